@@ -1,0 +1,1 @@
+"""MCAP recording, reading, repair and bag -> dataset conversion (no rclpy import)."""

@@ -1,0 +1,1 @@
+"""The method itself (paper Sec. III): pure Python + torch, never imports rclpy."""

@@ -1,0 +1,9 @@
+# Sourced by every script: DDS stays on loopback, and each run gets its own domain id.
+# shellcheck shell=bash
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+unset ROS_LOCALHOST_ONLY
+if [ -z "${ROS_DOMAIN_ID:-}" ]; then
+  # 10..99 derived from this shell's PID; 0 stays free for the user's own graph
+  export ROS_DOMAIN_ID=$(( 10 + $$ % 90 ))
+fi
+export MUJOCO_GL=${MUJOCO_GL:-egl}
