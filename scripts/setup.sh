@@ -51,7 +51,7 @@ fi
 msg_hash=$(hash_of msg_defs/package.xml msg_defs/CMakeLists.txt msg_defs/msg/*.msg)
 if ! stamp_ok msgs "$msg_hash" || [ ! -d "$VENV/lib/python3.11/site-packages/physreflect_msgs" ]; then
   log "building msg_defs (physreflect_msgs) with cmake"
-  rm -rf build/msgs
+  rm -rf build/msgs && mkdir -p build
   export AMENT_PREFIX_PATH=$VENV
   cmake -S msg_defs -B build/msgs -DCMAKE_PREFIX_PATH="$VENV" -DCMAKE_INSTALL_PREFIX="$VENV" \
     -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF > build/msgs.log 2>&1 \
