@@ -20,12 +20,14 @@ endforeach()
 set(msg_files
   "msg/AbstractState.msg"
   "msg/ActionSegment.msg"
+  "msg/ArmObservation.msg"
   "msg/CandidateSet.msg"
   "msg/EnergyReport.msg"
   "msg/EpisodeCommand.msg"
   "msg/EpisodeStatus.msg"
   "msg/Guidance.msg"
   "msg/ResampleRequest.msg"
+  "msg/StepReport.msg"
   "msg/Transition.msg"
 )
 

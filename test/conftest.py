@@ -10,6 +10,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "test"))
+sys.path.insert(0, str(ROOT / "test" / "ros"))
 
 from physreflect_ros.rosenv import apply_ros_env  # noqa: E402
 

@@ -61,16 +61,22 @@ def main() -> int:
                 rclpy.spin_once(node, timeout_sec=0.1)
             return 0
         received: dict[str, object] = {}
+        raw: dict[str, bytes] = {}
         for name in names:
             node.create_subscription(
                 message_class(name), topic_of(name),
                 lambda msg, n=name: received.setdefault(n, from_rclpy(msg)), QOS,
             )
-        while len(received) < len(names) and time.monotonic() < deadline:
+            # the same message as the DDS payload bytes (what the recorder writes to bags)
+            node.create_subscription(
+                message_class(name), topic_of(name), lambda data, n=name: raw.setdefault(n, bytes(data)), QOS,
+                raw=True,
+            )
+        while (len(received) < len(names) or len(raw) < len(names)) and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.1)
         for name, plain in received.items():
-            print(json.dumps({"type": name, "msg": jsonable(plain)}), flush=True)
-        return 0 if len(received) == len(names) else 1
+            print(json.dumps({"type": name, "msg": jsonable(plain), "raw": raw.get(name, b"").hex()}), flush=True)
+        return 0 if len(received) == len(raw) == len(names) else 1
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

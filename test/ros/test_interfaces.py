@@ -35,25 +35,42 @@ def test_every_field_is_commented() -> None:
                 assert "#" in line, f"{path.name}: field without a comment: {line!r}"
 
 
+def assert_same_cdr(typename: str, ours: bytes, rosbags_bytes: bytes, trailing: str = "none") -> None:
+    """Every content byte equal; only alignment padding may differ (Fast CDR leaves it uninitialised).
+
+    trailing="estimate": bytes past the end of the message are allowed: rclpy's serialize_message
+    reports rmw_fastrtps' size *estimate* as the length, which overshoots by up to 4 bytes per empty
+    float64 sequence. trailing="align4": the DDS payload, which Fast DDS pads to a multiple of 4.
+    """
+    if trailing == "estimate":
+        assert len(ours) >= len(rosbags_bytes), f"{typename}: rclpy {len(ours)} B < rosbags {len(rosbags_bytes)} B"
+        ours = ours[: len(rosbags_bytes)]
+    elif trailing == "align4":
+        padded = len(rosbags_bytes) + (-len(rosbags_bytes)) % 4
+        assert len(ours) == padded, f"{typename}: DDS payload {len(ours)} B, expected {padded} B"
+        ours = ours[: len(rosbags_bytes)]
+    sizes = f"rclpy {len(ours)} B, rosbags {len(rosbags_bytes)} B"
+    assert len(ours) == len(rosbags_bytes), f"{typename}: {sizes}"
+    data = cdr_data_mask(STORE, typename, rosbags_bytes)
+    a = np.frombuffer(ours, dtype=np.uint8)
+    b = np.frombuffer(rosbags_bytes, dtype=np.uint8)
+    differ = np.flatnonzero((a != b) & data)
+    assert differ.size == 0, f"{typename}: content bytes differ at offsets {differ.tolist()[:10]}"
+    assert not b[~data].any(), "rosbags writes zero padding"
+
+
 @pytest.mark.parametrize("typename", NAMES)
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_rclpy_bytes_equal_rosbags_cdr(typename: str, seed: int) -> None:
     plain = random_plain(STORE, typename, np.random.default_rng(seed))
     rclpy_bytes = bytes(serialize_message(to_rclpy(plain, message_class(typename))))
     rosbags_bytes = bytes(STORE.serialize_cdr(to_rosbags(plain, typename, STORE), typename))
-    sizes = f"rclpy {len(rclpy_bytes)} B, rosbags {len(rosbags_bytes)} B"
-    assert len(rclpy_bytes) == len(rosbags_bytes), f"{typename}: {sizes}"
-    # every content byte is equal; only alignment padding (uninitialised in Fast CDR) may differ
-    data = cdr_data_mask(STORE, typename, rosbags_bytes)
-    a = np.frombuffer(rclpy_bytes, dtype=np.uint8)
-    b = np.frombuffer(rosbags_bytes, dtype=np.uint8)
-    differ = np.flatnonzero((a != b) & data)
-    assert differ.size == 0, f"{typename}: content bytes differ at offsets {differ.tolist()[:10]}"
-    assert not b[~data].any(), "rosbags writes zero padding"
+    assert_same_cdr(typename, rclpy_bytes, rosbags_bytes, trailing="estimate")
     # and each side decodes the other's bytes to the same content
     back = from_rclpy(deserialize_message(rosbags_bytes, message_class(typename)))
     assert plain_equal(back, plain)
-    assert plain_equal(from_rosbags(STORE.deserialize_cdr(rclpy_bytes, typename), STORE), plain)
+    exact = rclpy_bytes[: len(rosbags_bytes)]
+    assert plain_equal(from_rosbags(STORE.deserialize_cdr(exact, typename), STORE), plain)
 
 
 def test_type_hashes_agree() -> None:

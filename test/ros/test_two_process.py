@@ -10,7 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from msg_samples import random_plain
+from test_interfaces import assert_same_cdr
 
+from physreflect_ros.bag.plain import from_rosbags, plain_equal, to_rosbags
 from physreflect_ros.bag.typestore import message_names, typestore
 
 PEER = Path(__file__).with_name("peer.py")
@@ -50,7 +52,16 @@ def test_every_message_type_crosses_processes(ros_environ: dict[str, str]) -> No
     store = typestore()
     rng = np.random.default_rng(SEED)
     expected = {name: random_plain(store, name, rng) for name in message_names()}
-    got = {rec["type"]: rec["msg"] for rec in map(json.loads, out.splitlines())}
+    records = [json.loads(line) for line in out.splitlines()]
+    got = {rec["type"]: rec["msg"] for rec in records}
     assert got.keys() == expected.keys()
     for name, plain in expected.items():
         _equal(plain, got[name], name)
+    # the DDS payload (what the recorder writes) is rosbags' CDR byte for byte (alignment padding
+    # aside), and rosbags decodes it to the published content
+    for rec in records:
+        name = rec["type"]
+        payload = bytes.fromhex(rec["raw"])
+        ours = store.serialize_cdr(to_rosbags(expected[name], name, store), name)
+        assert_same_cdr(name, payload, bytes(ours), trailing="align4")
+        assert plain_equal(from_rosbags(store.deserialize_cdr(payload, name), store), expected[name]), name

@@ -1,0 +1,1 @@
+"""Running the node graph: the process launcher and the in-process runner share one description."""

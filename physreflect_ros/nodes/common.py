@@ -1,0 +1,126 @@
+"""Shared pieces of the thin node adapters: QoS by stream, typed parameters, topic names, spinning."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+# QoS by stream: sensors best effort and shallow; decisions reliable; configuration latched
+SENSOR_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
+RELIABLE_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+LATCHED_QOS = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+)
+
+
+class Topics:
+    """Topic names of the graph (relative, so a namespace moves the whole graph)."""
+
+    JOINT_STATES = "joint_states"
+    WRENCH = "wrist_wrench"
+    OBJECT_POSES = "object_poses"
+    IMAGE_OVERHEAD = "camera/overhead/image_raw"
+    IMAGE_WRIST = "camera/wrist/image_raw"
+    OBSERVATION = "physreflect/observation"
+    STATE = "physreflect/state"
+    CANDIDATES = "physreflect/candidates"
+    ENERGY = "physreflect/energy"
+    RESAMPLE = "physreflect/resample_request"
+    ACTION = "physreflect/action_segment"
+    STEP_REPORT = "physreflect/step_report"
+    TRANSITION = "physreflect/transition"
+    GUIDANCE = "physreflect/guidance"
+    EPISODE_STATUS = "physreflect/episode_status"
+    EPISODE_COMMAND = "physreflect/episode_command"
+    POLICY_LATENCY = "physreflect/policy_latency"
+
+
+class ParameterError(ValueError):
+    """A node parameter has a bad value; the message names it."""
+
+
+@dataclass(frozen=True)
+class Param:
+    """Declaration of one node parameter: default, description and allowed range or choices."""
+
+    name: str
+    default: Any
+    description: str
+    low: float | None = None
+    high: float | None = None
+    choices: Sequence[str] | None = None
+
+    def descriptor(self) -> ParameterDescriptor:
+        """The rcl ParameterDescriptor (ranges are enforced by rcl on set as well)."""
+        desc = ParameterDescriptor(name=self.name, description=self.description)
+        if isinstance(self.default, bool):
+            desc.type = ParameterType.PARAMETER_BOOL
+        elif isinstance(self.default, int):
+            desc.type = ParameterType.PARAMETER_INTEGER
+            if self.low is not None and self.high is not None:
+                desc.integer_range = [IntegerRange(from_value=int(self.low), to_value=int(self.high), step=0)]
+        elif isinstance(self.default, float):
+            desc.type = ParameterType.PARAMETER_DOUBLE
+            if self.low is not None and self.high is not None:
+                desc.floating_point_range = [
+                    FloatingPointRange(from_value=float(self.low), to_value=float(self.high), step=0.0)
+                ]
+        elif isinstance(self.default, str):
+            desc.type = ParameterType.PARAMETER_STRING
+            if self.choices:
+                desc.additional_constraints = "one of: " + ", ".join(self.choices)
+        elif isinstance(self.default, list):
+            desc.type = ParameterType.PARAMETER_STRING_ARRAY
+        return desc
+
+
+def declare_parameters(node: Node, params: Sequence[Param]) -> dict[str, Any]:
+    """Declare every parameter with its descriptor, validate the values, return them by name."""
+    values: dict[str, Any] = {}
+    for p in params:
+        try:
+            value = node.declare_parameter(p.name, p.default, p.descriptor()).value
+        except Exception as exc:  # rclpy raises InvalidParameterValueException / type errors
+            msg = f"{node.get_name()}: parameter {p.name!r}: {exc}"
+            raise ParameterError(msg) from exc
+        if p.choices is not None and value not in p.choices:
+            msg = f"{node.get_name()}: parameter {p.name!r} must be one of {list(p.choices)}, got {value!r}"
+            raise ParameterError(msg)
+        numeric = isinstance(value, int | float) and not isinstance(value, bool)
+        if numeric and ((p.low is not None and value < p.low) or (p.high is not None and value > p.high)):
+                msg = f"{node.get_name()}: parameter {p.name!r} must be in [{p.low}, {p.high}], got {value!r}"
+                raise ParameterError(msg)
+        values[p.name] = value
+    return values
+
+
+def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> int:
+    """Jazzy shutdown idiom around one node; a bad parameter exits 2 with the message, not a traceback."""
+    rclpy.init(args=args)
+    node: Node | None = None
+    code = 0
+    try:
+        node = factory()
+        rclpy.spin(node)
+    except ParameterError as exc:
+        print(f"[error] {exc}", file=sys.stderr, flush=True)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if callable(close):
+                close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
