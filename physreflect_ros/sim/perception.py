@@ -1,0 +1,145 @@
+"""Frozen perception front-end P: observation history + instruction -> abstract state s_t (float32).
+
+The layout is identical for all five tasks (STATE_SPEC, 49 dims), so one forward/inverse model can
+serve every task; unused object slots are zeros with presence flag 0. Fields (base frame, SI units):
+  ee_pos       tcp position x, y, z (m)
+  ee_rot6      first two columns of the tcp rotation matrix (unitless, continuous, no wrap-around)
+  ee_vel       tcp velocity from the last two observations (m/s)
+  gripper      pad opening (m, 0..0.08), last gripper command (0 open .. 1 closed)
+  obj0 / obj1  object position minus tcp (m), object position minus its goal (m), presence flag
+               obj0 is the manipulated object; obj1 the second entity (distractor, handle, lid, socket)
+  articulation normalized drawer opening / lid angle / press depth in [0, 1], presence flag
+  wrench       wrist force (N) in the base frame and torque (N m) in the sensor frame, hand weight tared
+  stage        progress (completed stages / stage count), one-hot of the current stage (6 slots)
+  task         one-hot of the task named by the instruction (keyword match)
+  grasp        1 when the gripper is closed on something near the tcp (heuristic from obs only)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from physreflect_ros.core.state_spec import StateSpec
+from physreflect_ros.sim.errors import SimError
+
+TASK_NAMES = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")
+# instruction keywords -> task, checked in this order (every template of a task contains its keyword)
+TASK_KEYWORDS = (
+    ("drawer", "drawer_cycle"),
+    ("lid", "lid_open"),
+    ("slot", "shelf_insert"),
+    ("assemble", "part_assembly"),
+    ("container", "table_busy"),
+)
+MAX_STAGES = 6
+
+
+def _names() -> tuple[tuple[str, ...], dict[str, tuple[int, int]]]:
+    blocks: list[tuple[str, list[str]]] = [
+        ("ee_pos", ["ee_pos.x", "ee_pos.y", "ee_pos.z"]),
+        ("ee_rot6", [f"ee_rot6.{i}" for i in range(6)]),
+        ("ee_vel", ["ee_vel.x", "ee_vel.y", "ee_vel.z"]),
+        ("gripper", ["gripper.opening", "gripper.command"]),
+    ]
+    for k in range(2):
+        blocks.append(
+            (
+                f"obj{k}",
+                [
+                    f"obj{k}.rel_ee.x",
+                    f"obj{k}.rel_ee.y",
+                    f"obj{k}.rel_ee.z",
+                    f"obj{k}.rel_goal.x",
+                    f"obj{k}.rel_goal.y",
+                    f"obj{k}.rel_goal.z",
+                    f"obj{k}.present",
+                ],
+            )
+        )
+    blocks += [
+        ("articulation", ["articulation.value", "articulation.present"]),
+        ("wrench", ["force.x", "force.y", "force.z", "torque.x", "torque.y", "torque.z"]),
+        ("stage", ["stage.progress"] + [f"stage.onehot{i}" for i in range(MAX_STAGES)]),
+        ("task", [f"task.{t}" for t in TASK_NAMES]),
+        ("grasp", ["grasp.flag"]),
+    ]
+    names: list[str] = []
+    spans: dict[str, tuple[int, int]] = {}
+    for bname, fields in blocks:
+        spans[bname] = (len(names), len(names) + len(fields))
+        names += fields
+    return tuple(names), spans
+
+
+_N, _B = _names()
+STATE_SPEC = StateSpec(_N, _B)
+
+
+@dataclass(frozen=True)
+class Obs:
+    """One observation: proprioception, F/T, tracked object poses (noisy when sensor noise is on), stage."""
+
+    step: int
+    time: float
+    task: str
+    qpos: np.ndarray  # (7,) rad
+    qvel: np.ndarray  # (7,) rad/s
+    tcp_pos: np.ndarray  # (3,) m
+    tcp_mat: np.ndarray  # (3, 3)
+    gripper_opening: float  # m
+    gripper_command: float  # 0..1
+    wrench: np.ndarray  # (6,) force N (base frame), torque N m (sensor frame), tared
+    objects: np.ndarray  # (2, 3) m, object positions (zeros where absent)
+    goals: np.ndarray  # (2, 3) m, goal positions of the two slots
+    present: np.ndarray  # (2,) 0/1
+    articulation: float  # normalized, 0 when absent
+    articulation_present: bool
+    stage: int  # completed stages
+    n_stages: int
+
+
+def task_from_instruction(instruction: str) -> str | None:
+    """Task named by an instruction (keyword match), None when none matches."""
+    text = instruction.lower()
+    for word, task in TASK_KEYWORDS:
+        if word in text:
+            return task
+    return None
+
+
+def perceive(obs_history: Sequence[Obs], instruction: str) -> np.ndarray:
+    """Abstract state s_t (float32, STATE_SPEC layout) from the observations so far and the instruction."""
+    if len(obs_history) == 0:
+        msg = "perceive needs at least one observation"
+        raise SimError(msg)
+    o = obs_history[-1]
+    s = np.zeros(STATE_SPEC.dim, dtype=np.float64)
+    s[STATE_SPEC.block("ee_pos")] = o.tcp_pos
+    s[STATE_SPEC.block("ee_rot6")] = np.concatenate([o.tcp_mat[:, 0], o.tcp_mat[:, 1]])
+    if len(obs_history) > 1:
+        prev = obs_history[-2]
+        dt = o.time - prev.time
+        if dt > 0:
+            s[STATE_SPEC.block("ee_vel")] = (o.tcp_pos - prev.tcp_pos) / dt
+    s[STATE_SPEC.block("gripper")] = (o.gripper_opening, o.gripper_command)
+    for k in range(2):
+        if o.present[k] > 0:
+            s[STATE_SPEC.block(f"obj{k}")] = np.concatenate(
+                [o.objects[k] - o.tcp_pos, o.objects[k] - o.goals[k], [1.0]]
+            )
+    if o.articulation_present:
+        s[STATE_SPEC.block("articulation")] = (o.articulation, 1.0)
+    s[STATE_SPEC.block("wrench")] = o.wrench
+    st = STATE_SPEC.block("stage")
+    s[st.start] = o.stage / max(o.n_stages, 1)
+    if o.stage < min(o.n_stages, MAX_STAGES):
+        s[st.start + 1 + o.stage] = 1.0
+    task = task_from_instruction(instruction)
+    if task is not None:
+        s[STATE_SPEC.block("task").start + TASK_NAMES.index(task)] = 1.0
+    near = o.present[0] > 0 and float(np.linalg.norm(o.objects[0] - o.tcp_pos)) < 0.05
+    s[STATE_SPEC.block("grasp")] = float(o.gripper_command > 0.5 and o.gripper_opening > 0.004 and near)
+    return s.astype(np.float32)

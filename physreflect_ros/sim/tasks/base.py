@@ -1,0 +1,271 @@
+"""Task interface (dm_control style: the task owns scene content, stages and success; Physics owns MuJoCo)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from physreflect_ros.sim.physics import MAX_DPOS, R_DOWN, Physics, rotvec_from_mat, rpy_to_mat
+
+if TYPE_CHECKING:
+    from physreflect_ros.sim.env import Env
+
+COLORS: dict[str, tuple[float, float, float]] = {
+    "red": (0.85, 0.15, 0.12),
+    "green": (0.15, 0.7, 0.2),
+    "blue": (0.15, 0.3, 0.85),
+    "yellow": (0.95, 0.85, 0.1),
+    "purple": (0.55, 0.2, 0.7),
+    "orange": (0.95, 0.5, 0.1),
+    "cyan": (0.1, 0.75, 0.8),
+}
+
+Vec = np.ndarray
+Action = np.ndarray
+
+
+def rgba(name: str, alpha: float = 1.0) -> str:
+    """MJCF rgba string of a palette colour."""
+    r, g, b = COLORS[name]
+    return f"{r:.3f} {g:.3f} {b:.3f} {alpha:.2f}"
+
+
+def fmt(v: Vec | tuple[float, ...] | list[float]) -> str:
+    """Space-separated numbers for MJCF attributes."""
+    return " ".join(f"{float(x):.5f}" for x in v)
+
+
+def box(
+    name: str, pos: Vec | tuple[float, ...], size: Vec | tuple[float, ...], cls: str = "fixture", extra: str = ""
+) -> str:
+    """A box geom element."""
+    return f'<geom name="{name}" class="{cls}" pos="{fmt(pos)}" size="{fmt(size)}" {extra}/>'
+
+
+def open_box(
+    prefix: str,
+    inner: tuple[float, float],
+    height: float,
+    wall: float,
+    z0: float,
+    *,
+    cls: str = "fixture",
+    extra: str = "",
+    floor: bool = True,
+) -> str:
+    """Geoms of an open-top container (floor + 4 walls) centred at the body origin; inner = half sizes x, y."""
+    ix, iy = inner
+    parts = []
+    if floor:
+        parts.append(box(f"{prefix}_floor", (0, 0, z0 + wall / 2), (ix + wall, iy + wall, wall / 2), cls, extra))
+    zc = z0 + height / 2
+    parts.append(box(f"{prefix}_wall_xp", (ix + wall / 2, 0, zc), (wall / 2, iy + wall, height / 2), cls, extra))
+    parts.append(box(f"{prefix}_wall_xn", (-ix - wall / 2, 0, zc), (wall / 2, iy + wall, height / 2), cls, extra))
+    parts.append(box(f"{prefix}_wall_yp", (0, iy + wall / 2, zc), (ix, wall / 2, height / 2), cls, extra))
+    parts.append(box(f"{prefix}_wall_yn", (0, -iy - wall / 2, zc), (ix, wall / 2, height / 2), cls, extra))
+    return "\n".join(parts)
+
+
+def free_box(name: str, pos: Vec, half: Vec, color: str, yaw: float = 0.0) -> str:
+    """A free-floating box object body (graspable)."""
+    q = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+    return (
+        f'<body name="{name}" pos="{fmt(pos)}" quat="{fmt(q)}"><freejoint name="{name}_joint"/>'
+        f'<geom name="{name}_geom" class="object" size="{fmt(half)}" rgba="{rgba(color)}"/></body>'
+    )
+
+
+class Task:
+    """One long-horizon task: randomized scene, ordered stages with a detector, success, instruction."""
+
+    name: str = "task"
+    stages: tuple[str, ...] = ()
+    max_steps: int = 200
+    templates: tuple[str, ...] = ()
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.sample(rng)
+        self.instruction = self.make_instruction(rng)
+
+    # ---- scene --------------------------------------------------------------------------
+    def sample(self, rng: np.random.Generator) -> None:
+        """Draw the randomized scene parameters (poses, sizes, colours)."""
+        raise NotImplementedError
+
+    def bodies_xml(self) -> str:
+        """Worldbody content of the task."""
+        raise NotImplementedError
+
+    def extras_xml(self) -> str:
+        """Top-level MJCF sections (contact excludes, equality, ...)."""
+        return ""
+
+    def make_instruction(self, rng: np.random.Generator) -> str:
+        """Language instruction from the task's templates."""
+        return str(rng.choice(list(self.templates))).format(**self.template_fields())
+
+    def template_fields(self) -> dict[str, str]:
+        """Words the instruction templates fill in."""
+        return {}
+
+    def bind(self, physics: Physics) -> None:
+        """Cache named handles and initial poses after compilation/reset."""
+        self.physics = physics
+
+    # names of free bodies that disturbances may push / re-weigh
+    def movable_bodies(self) -> tuple[str, ...]:
+        """Free-body names that pushes and mass changes act on."""
+        return ()
+
+    def push_bodies(self) -> tuple[str, ...]:
+        """Bodies random pushes act on: what the robot manipulates (a pushed distractor is not its fault)."""
+        gb = self.grasp_body()
+        return (gb,) if gb is not None else ()
+
+    def grasp_body(self) -> str | None:
+        """Name of the body the gripper is meant to carry now (for slip events)."""
+        return None
+
+    # ---- stages ---------------------------------------------------------------------------
+    def stage_done(self, k: int) -> bool:
+        """Whether stage k's condition holds now (checked only once stages < k are done)."""
+        raise NotImplementedError
+
+    def final_ok(self) -> bool:
+        """Conditions that must hold at the end besides the stages (e.g. nothing knocked off)."""
+        return True
+
+    def failed(self) -> bool:
+        """Irrecoverable failure (ends the episode early)."""
+        return False
+
+    # ---- observation -------------------------------------------------------------------------
+    def object_slots(self) -> list[tuple[Vec, Vec] | None]:
+        """Two object slots: (object position, goal position) in the base frame, or None."""
+        raise NotImplementedError
+
+    def articulation(self) -> float | None:
+        """Normalized articulation state in [0, 1] (drawer opening, lid angle, press depth) or None."""
+        return None
+
+    def diagnostics(self) -> dict[str, float]:
+        """Task-specific privileged diagnostics (misalignment, ...)."""
+        return {}
+
+    # ---- expert -----------------------------------------------------------------------------
+    def script(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+        """Scripted expert using privileged state; yields one action per control step."""
+        raise NotImplementedError
+
+    # ---- helpers ----------------------------------------------------------------------------
+    def body_pos(self, name: str) -> Vec:
+        """World position of a body."""
+        return self.physics.data.body(name).xpos.copy()
+
+    def body_mat(self, name: str) -> Vec:
+        """World orientation of a body."""
+        return self.physics.data.body(name).xmat.reshape(3, 3).copy()
+
+    def touching(self, geom_a: set[int], geom_b: set[int]) -> bool:
+        """Whether any active contact joins the two geom sets."""
+        d = self.physics.data
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if (g1 in geom_a and g2 in geom_b) or (g1 in geom_b and g2 in geom_a):
+                return True
+        return False
+
+    def geoms_of(self, body: str) -> set[int]:
+        """Geom ids of one body (cached per compiled model: stage checks call this every step)."""
+        m = self.physics.model
+        cache = self.__dict__.setdefault("_geom_cache", {})
+        key = (id(m), body)
+        if key not in cache:
+            bid = m.body(body).id
+            cache[key] = {i for i in range(m.ngeom) if m.geom_bodyid[i] == bid}
+        return cache[key]
+
+    def off_table(self, body: str) -> bool:
+        """Body left the table top area (the table collides as a plane, so leaving means passing its edge)."""
+        p = self.body_pos(body)
+        return bool(p[2] < -0.05 or not (-0.15 < p[0] < 1.05) or abs(p[1]) > 0.65)
+
+    def pinched(self, body: str) -> bool:
+        """Both finger pads touch the body (a grasp)."""
+        gs = self.geoms_of(body)
+        left, right = self.physics.pad_ids
+        return self.touching({left}, gs) and self.touching({right}, gs)
+
+    def pad_touch(self, body: str) -> bool:
+        """Either finger pad touches the body."""
+        return self.touching(set(self.physics.pad_ids), self.geoms_of(body))
+
+
+class ExpertNoise:
+    """Per-episode perturbations of the scripted expert (zero for the clean expert)."""
+
+    def __init__(self, rng: np.random.Generator | None, scale: float = 0.0) -> None:
+        self.rng = rng
+        self.scale = scale
+        # a constant aiming bias per episode: the noisy expert consistently misjudges positions
+        self.bias = rng.normal(0.0, 0.004 * scale, 3) if (rng is not None and scale > 0) else np.zeros(3)
+
+    def perturb(self, action: Action) -> Action:
+        """Add action noise (position, rotation) and occasional gripper glitches."""
+        if self.rng is None or self.scale <= 0:
+            return action
+        a = action.copy()
+        a[:3] += self.rng.normal(0.0, 0.006 * self.scale, 3)
+        a[3:6] += self.rng.normal(0.0, 0.02 * self.scale, 3)
+        if self.rng.random() < 0.01 * self.scale:
+            a[6] = 1.0 - a[6]
+        return a
+
+
+def move_action(
+    env: Env, target: Vec, grip: float, *, yaw: float = 0.0, speed: float = 0.035, noise: ExpertNoise | None = None
+) -> Action:
+    """Action stepping the tcp toward target (m) with top-down orientation at yaw (rad)."""
+    p = env.physics.tcp_pos()
+    rot = env.physics.tcp_mat()
+    tgt = np.asarray(target, dtype=np.float64) + (noise.bias if noise is not None else 0.0)
+    d = tgt - p
+    n = float(np.linalg.norm(d))
+    if n > speed:
+        d *= speed / n
+    r_des = rpy_to_mat(np.array([0.0, 0.0, yaw])) @ R_DOWN
+    rv = rotvec_from_mat(r_des @ rot.T)
+    a = np.concatenate([np.clip(d, -MAX_DPOS, MAX_DPOS), np.clip(rv, -0.25, 0.25), [grip]])
+    return noise.perturb(a) if noise is not None else a
+
+
+def goto(
+    env: Env,
+    target: Vec | Callable[[], Vec],
+    grip: float,
+    *,
+    tol: float = 0.004,
+    max_steps: int = 40,
+    yaw: float = 0.0,
+    speed: float = 0.035,
+    noise: ExpertNoise | None = None,
+) -> Iterator[Action]:
+    """Yield actions until the tcp is within tol of target (a point or a callable giving one)."""
+    for _ in range(max_steps):
+        t = target() if callable(target) else target
+        if np.linalg.norm(np.asarray(t) - env.physics.tcp_pos()) < tol:
+            return
+        yield move_action(env, t, grip, yaw=yaw, speed=speed, noise=noise)
+
+
+def hold(
+    env: Env, grip: float, n: int, *, target: Vec | None = None, yaw: float = 0.0, noise: ExpertNoise | None = None
+) -> Iterator[Action]:
+    """Yield n actions holding the tcp (at target if given) while commanding the gripper."""
+    for _ in range(n):
+        t = env.physics.tcp_pos() if target is None else target
+        yield move_action(env, t, grip, yaw=yaw, noise=noise)
