@@ -1,0 +1,631 @@
+"""Phase I of Algorithm 1 on in-memory datasets: joint pretraining, evaluator refinement, policy alignment.
+
+Losses are computed in normalized units (NormStats fitted on D_mix): L_dyn on the normalized
+state residual F predicts, L_inv and L_cyc on normalized actions; L_policy is the segment NLL divided
+by H*A (a per-dimension NLL, so the lambdas weigh it against per-dimension MSEs).
+Stage (c) uses reparameterized samples of every mixture component weighted by the mixture
+probabilities (BuiltinPolicy.rsample_components), so E[E_feas] is differentiable in all policy
+outputs. The -CT ablation is lambda_cyc = 0 (variant "ct").
+
+Resumption: after every epoch the full training state goes to <out>/train_state.pt; a rerun with
+the same config continues after the last completed epoch. Each epoch's randomness is seeded from
+(seed, stage, epoch), so a resumed run repeats the batches of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from physreflect_ros.core.errors import ConfigError, DatasetError
+from physreflect_ros.core.state_spec import StateSpec
+
+# ------------------------------------------------------------------------------------------ data
+
+
+@dataclass
+class TransitionDataset:
+    """Transitions (s_t, a_t, s_{t+1}) with episode/step ids so H-step segments can be formed."""
+
+    states: np.ndarray  # (N,D)
+    actions: np.ndarray  # (N,A)
+    next_states: np.ndarray  # (N,D)
+    episode_ids: np.ndarray  # (N,) int
+    step_ids: np.ndarray  # (N,) int, consecutive within an episode
+    instruction_ids: np.ndarray | None = None  # (N,) index into instructions; None = all 0
+    instructions: tuple[str, ...] = ("",)
+    feasible: np.ndarray | None = None  # (N,) bool label, optional (evaluation only)
+
+    def __post_init__(self) -> None:
+        self.states = np.ascontiguousarray(self.states, dtype=np.float32)
+        self.actions = np.ascontiguousarray(self.actions, dtype=np.float32)
+        self.next_states = np.ascontiguousarray(self.next_states, dtype=np.float32)
+        n = self.states.shape[0] if self.states.ndim == 2 else -1
+        if self.states.ndim != 2 or self.next_states.shape != self.states.shape:
+            msg = f"states and next_states must both be (N,D), got {self.states.shape} and {self.next_states.shape}"
+            raise DatasetError(msg)
+        if self.actions.ndim != 2 or self.actions.shape[0] != n:
+            msg = f"actions must be ({n},A), got {self.actions.shape}"
+            raise DatasetError(msg)
+        self.episode_ids = np.asarray(self.episode_ids, dtype=np.int64).reshape(-1)
+        self.step_ids = np.asarray(self.step_ids, dtype=np.int64).reshape(-1)
+        if self.episode_ids.shape[0] != n or self.step_ids.shape[0] != n:
+            msg = (
+                f"episode_ids and step_ids must have {n} entries, "
+                f"got {self.episode_ids.shape[0]} and {self.step_ids.shape[0]}"
+            )
+            raise DatasetError(msg)
+        if self.instruction_ids is None:
+            self.instruction_ids = np.zeros(n, dtype=np.int64)
+        self.instruction_ids = np.asarray(self.instruction_ids, dtype=np.int64).reshape(-1)
+        self.instructions = tuple(str(s) for s in self.instructions)
+        if self.instruction_ids.shape[0] != n:
+            msg = f"instruction_ids must have {n} entries, got {self.instruction_ids.shape[0]}"
+            raise DatasetError(msg)
+        if n and (self.instruction_ids.min() < 0 or self.instruction_ids.max() >= len(self.instructions)):
+            msg = (
+                f"instruction_ids must index {len(self.instructions)} instructions, "
+                f"got range [{self.instruction_ids.min()}, {self.instruction_ids.max()}]"
+            )
+            raise DatasetError(msg)
+        if self.feasible is not None:
+            self.feasible = np.asarray(self.feasible, dtype=bool).reshape(-1)
+            if self.feasible.shape[0] != n:
+                msg = f"feasible must have {n} entries, got {self.feasible.shape[0]}"
+                raise DatasetError(msg)
+        for name in ("states", "actions", "next_states"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                msg = f"{name} contains NaN/inf"
+                raise DatasetError(msg)
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def state_dim(self) -> int:
+        """D."""
+        return int(self.states.shape[1])
+
+    @property
+    def action_dim(self) -> int:
+        """A."""
+        return int(self.actions.shape[1])
+
+    def segment_starts(self, horizon: int) -> np.ndarray:
+        """Rows i such that rows i..i+H-1 are consecutive steps of one episode."""
+        n = len(self)
+        if horizon < 1:
+            msg = f"horizon must be >= 1, got {horizon}"
+            raise DatasetError(msg)
+        if n < horizon:
+            return np.zeros(0, dtype=np.int64)
+        m = n - horizon + 1
+        ok = np.ones(m, dtype=bool)
+        for h in range(1, horizon):
+            ok &= self.episode_ids[h : h + m] == self.episode_ids[:m]
+            ok &= self.step_ids[h : h + m] == self.step_ids[:m] + h
+        return np.nonzero(ok)[0].astype(np.int64)
+
+    def segments(self, horizon: int, starts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(start states (M,D), action segments (M,H,A), instruction ids (M,)) for segment starts."""
+        st = self.segment_starts(horizon) if starts is None else np.asarray(starts, dtype=np.int64)
+        idx = st[:, None] + np.arange(horizon)[None]
+        return self.states[st], self.actions[idx], self.instruction_ids[st]  # type: ignore[index]
+
+    def instruction_strings(self, ids: np.ndarray) -> list[str]:
+        """Instruction text of instruction ids."""
+        return [self.instructions[int(i)] for i in ids]
+
+    def subset(self, rows: np.ndarray) -> TransitionDataset:
+        """Rows selected by a boolean mask or an index array (order kept)."""
+        r = np.asarray(rows)
+        if r.dtype == bool:
+            r = np.nonzero(r)[0]
+        ids = self.instruction_ids if self.instruction_ids is not None else np.zeros(len(self), dtype=np.int64)
+        return TransitionDataset(
+            self.states[r],
+            self.actions[r],
+            self.next_states[r],
+            self.episode_ids[r],
+            self.step_ids[r],
+            ids[r],
+            self.instructions,
+            None if self.feasible is None else self.feasible[r],
+        )
+
+    def split_episodes(self, fraction: float, seed: int = 0) -> tuple[TransitionDataset, TransitionDataset]:
+        """(kept, held-out) split by whole episodes; held-out gets ~fraction of the episodes."""
+        if not 0.0 <= fraction < 1.0:
+            msg = f"held-out fraction must be in [0, 1), got {fraction}"
+            raise ConfigError(msg)
+        eps = np.unique(self.episode_ids)
+        rng = np.random.default_rng(seed)
+        n_held = round(fraction * eps.size)
+        held = set(rng.permutation(eps)[:n_held].tolist())
+        mask = np.isin(self.episode_ids, list(held))
+        return self.subset(~mask), self.subset(mask)
+
+    def save_npz(self, path: str | Path, spec: StateSpec | None = None) -> None:
+        """Write the dataset (and optionally its StateSpec as JSON) to an .npz file."""
+        arrays: dict[str, Any] = {
+            "states": self.states,
+            "actions": self.actions,
+            "next_states": self.next_states,
+            "episode_ids": self.episode_ids,
+            "step_ids": self.step_ids,
+            "instruction_ids": self.instruction_ids,
+            "instructions": np.asarray(self.instructions, dtype=np.str_),
+        }
+        if self.feasible is not None:
+            arrays["feasible"] = self.feasible
+        if spec is not None:
+            arrays["state_spec_json"] = np.asarray(json.dumps(spec.to_dict()))
+        np.savez_compressed(path, **arrays)
+
+    @classmethod
+    def load_npz(cls, path: str | Path) -> tuple[TransitionDataset, StateSpec | None]:
+        """Read a dataset written by save_npz (or by the bag exporter) and its StateSpec if present."""
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in ("states", "actions", "next_states", "episode_ids", "step_ids") if k not in z]
+            if missing:
+                msg = f"{path}: missing arrays {missing}, has {sorted(z.files)}"
+                raise DatasetError(msg)
+            spec = StateSpec.from_dict(json.loads(str(z["state_spec_json"]))) if "state_spec_json" in z else None
+            ds = cls(
+                z["states"],
+                z["actions"],
+                z["next_states"],
+                z["episode_ids"],
+                z["step_ids"],
+                z.get("instruction_ids"),
+                tuple(z["instructions"].tolist()) if "instructions" in z else ("",),
+                z.get("feasible"),
+            )
+        return ds, spec
+
+
+# ---------------------------------------------------------------------------------------- config
+
+
+@dataclass
+class Phase1Config:
+    """Hyper-parameters of Phase I (Algorithm 1, stages a-c) and of the calibration that follows."""
+
+    seed: int = 0
+    horizon: int = 8
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    epochs_joint: int = 3
+    epochs_refine: int = 2
+    epochs_align: int = 1
+    max_steps_per_epoch: int = 0  # 0 = one full pass over the transitions
+    align_steps_per_epoch: int = 100
+    align_batch_size: int = 32
+    align_samples_per_component: int = 2  # the "K for alignment": samples per mixture component
+    lambda_dyn: float = 1.0
+    lambda_inv: float = 1.0
+    lambda_cyc: float = 1.0  # 0 gives the -CT ablation (checkpoint variant "ct")
+    lambda_feas: float = 0.01
+    hidden: tuple[int, ...] = (256, 256)  # F and G
+    policy_hidden: tuple[int, ...] = (256, 256)
+    n_components: int = 5
+    text_dim: int = 64
+    tau_e_quantile: float = 0.95
+    tau_delta_quantile: float = 0.95
+    holdout_fraction: float = 0.1
+    energy_weights: tuple[float, ...] | None = None
+    action_low: tuple[float, ...] = (-1.0, -1.0, -1.0, -1.0, -1.0, -1.0, 0.0)
+    action_high: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "policy_hidden", "action_low", "action_high"):
+            setattr(self, name, tuple(getattr(self, name)))
+        if self.energy_weights is not None:
+            self.energy_weights = tuple(float(w) for w in self.energy_weights)
+        ints_pos = (
+            "horizon",
+            "batch_size",
+            "align_batch_size",
+            "align_samples_per_component",
+            "n_components",
+            "text_dim",
+        )
+        for name in ints_pos:
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                msg = f"Phase1Config.{name} must be an integer >= 1, got {v!r}"
+                raise ConfigError(msg)
+        for name in ("epochs_joint", "epochs_refine", "epochs_align", "max_steps_per_epoch", "align_steps_per_epoch"):
+            v = getattr(self, name)
+            if int(v) != v or v < 0:
+                msg = f"Phase1Config.{name} must be an integer >= 0, got {v!r}"
+                raise ConfigError(msg)
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            msg = f"Phase1Config.lr must be > 0, got {self.lr}"
+            raise ConfigError(msg)
+        for name in ("weight_decay", "grad_clip", "lambda_dyn", "lambda_inv", "lambda_cyc", "lambda_feas"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                msg = f"Phase1Config.{name} must be finite and >= 0, got {v}"
+                raise ConfigError(msg)
+        for name in ("tau_e_quantile", "tau_delta_quantile"):
+            v = getattr(self, name)
+            if not 0 < v <= 1:
+                msg = f"Phase1Config.{name} must be in (0, 1], got {v}"
+                raise ConfigError(msg)
+        if not 0 <= self.holdout_fraction < 1:
+            msg = f"Phase1Config.holdout_fraction must be in [0, 1), got {self.holdout_fraction}"
+            raise ConfigError(msg)
+        if not self.hidden or not self.policy_hidden or min(self.hidden + self.policy_hidden) < 1:
+            msg = f"hidden sizes must be non-empty and positive, got {self.hidden} / {self.policy_hidden}"
+            raise ConfigError(msg)
+
+    @property
+    def variant(self) -> str:
+        """'ct' when trained without the cycle loss, else 'full'."""
+        return "ct" if self.lambda_cyc == 0 else "full"
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (lists instead of tuples)."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Phase1Config:
+        """Build from a (YAML-loaded) mapping; unknown keys are refused by name."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            msg = f"unknown Phase1Config keys {unknown}; known: {sorted(known)}"
+            raise ConfigError(msg)
+        return cls(**dict(data))
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> Phase1Config:
+        """Load from a YAML file (a mapping, optionally under a top-level 'phase1' key)."""
+        import yaml
+
+        data = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(data, Mapping):
+            msg = f"{path}: expected a YAML mapping, got {type(data).__name__}"
+            raise ConfigError(msg)
+        return cls.from_dict(data.get("phase1", data))
+
+
+# -------------------------------------------------------------------------------------- training
+
+
+@dataclass
+class Phase1Result:
+    """Trained models, calibrated thresholds, metrics and where the checkpoint went."""
+
+    policy: Any  # BuiltinPolicy
+    forward_model: Any  # ForwardModel
+    inverse_model: Any  # InverseModel
+    tau_e: float
+    tau_delta: Any  # TauDelta
+    metrics: dict[str, Any]
+    checkpoint_path: Path | None
+
+
+STAGES = ("joint", "refine", "align")
+
+
+def feasibility_losses(
+    forward_model: Any, inverse_model: Any, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(L_dyn, L_inv, L_cyc) in normalized units for a batch of transitions."""
+    l_dyn = (forward_model.normalized_delta(s, a) - forward_model.target_delta(s, s_next)).square().mean()
+    a_n = inverse_model.normalize_action(a)
+    l_inv = (inverse_model.normalized_action(s, s_next) - a_n).square().mean()
+    l_cyc = (inverse_model.normalized_action(s, forward_model(s, a)) - a_n).square().mean()
+    return l_dyn, l_inv, l_cyc
+
+
+class _Progress:
+    def __init__(self, total: int, desc: str, enabled: bool) -> None:
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, leave=False, dynamic_ncols=True)
+
+    def update(self, **post: float) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix({k: f"{v:.3g}" for k, v in post.items()}, refresh=False)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def train_phase1(
+    config: Phase1Config,
+    d_mix: TransitionDataset,
+    d_hq: TransitionDataset | None,
+    spec: StateSpec,
+    out_dir: str | Path | None = None,
+    *,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> Phase1Result:
+    """Run stages (a) joint, (b) refine, (c) align, then calibrate tau_E / tau_delta and save a checkpoint."""
+    from physreflect_ros.core.calibration import calibrate_tau_delta, calibrate_tau_e, one_step_discrepancies
+    from physreflect_ros.core.checkpoint import CheckpointBundle, save_checkpoint
+    from physreflect_ros.core.energy import FeasibilityScorer, energy_weights, rollout_energy
+    from physreflect_ros.core.evaluation import evaluate_backbone
+    from physreflect_ros.core.models import ForwardModel, InverseModel, ModelConfig
+    from physreflect_ros.core.normalization import NormStats
+    from physreflect_ros.policies.builtin import BuiltinPolicy, PolicyConfig
+
+    say = log or (lambda m: None)
+    if d_mix.state_dim != spec.dim:
+        msg = f"D_mix has state dim {d_mix.state_dim}, StateSpec has {spec.dim}"
+        raise DatasetError(msg)
+    hq_all = d_hq if d_hq is not None else d_mix
+    if hq_all.state_dim != spec.dim or hq_all.action_dim != d_mix.action_dim:
+        msg = (
+            f"D_hq dims ({hq_all.state_dim},{hq_all.action_dim}) differ from "
+            f"D_mix ({d_mix.state_dim},{d_mix.action_dim})"
+        )
+        raise DatasetError(msg)
+    hq_train, hq_held = hq_all.split_episodes(config.holdout_fraction, config.seed)
+    if len(hq_held) == 0 or hq_held.segment_starts(config.horizon).size == 0:
+        say("warning: held-out split of D_hq is empty; calibrating on the training data")
+        hq_held = hq_all
+    if len(hq_train) == 0:
+        hq_train = hq_all
+    mix_starts = d_mix.segment_starts(config.horizon)
+    if mix_starts.size == 0:
+        msg = f"D_mix has no {config.horizon}-step segments (episodes shorter than the horizon?)"
+        raise DatasetError(msg)
+
+    a_dim = d_mix.action_dim
+    stats = NormStats.fit(d_mix.states, d_mix.actions, d_mix.next_states, gripper_index=6 if a_dim == 7 else None)
+    mcfg = ModelConfig(spec.dim, a_dim, config.hidden)
+    pcfg = PolicyConfig(
+        spec.dim,
+        a_dim,
+        config.horizon,
+        config.n_components,
+        config.policy_hidden,
+        config.text_dim,
+        action_low=config.action_low,
+        action_high=config.action_high,
+    )
+    torch.manual_seed(config.seed)
+    policy = BuiltinPolicy(pcfg, stats)
+    fwd = ForwardModel(mcfg, stats)
+    inv = InverseModel(mcfg, stats)
+    w_a = torch.as_tensor(energy_weights(a_dim, config.energy_weights))
+
+    out = Path(out_dir) if out_dir is not None else None
+    state_path = out / "train_state.pt" if out is not None else None
+    history: list[dict[str, Any]] = []
+    done = {s: 0 for s in STAGES}
+    optim_state: dict[str, Any] | None = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    if state_path is not None and state_path.exists():
+        saved = torch.load(state_path, weights_only=True)
+        if saved.get("config") != config.to_dict():
+            msg = f"{state_path} was written with a different config; use a fresh --out directory or delete it"
+            raise ConfigError(msg)
+        policy.load_state_dict(saved["policy"])
+        fwd.load_state_dict(saved["forward"])
+        inv.load_state_dict(saved["inverse"])
+        history = list(saved["history"])
+        done = {str(k): int(v) for k, v in saved["done"].items()}
+        optim_state = saved.get("optim")
+        say(f"resuming from {state_path}: {done}")
+
+    def save_state(optim: torch.optim.Optimizer) -> None:
+        if state_path is None:
+            return
+        tmp = state_path.with_suffix(".tmp")
+        torch.save(
+            {
+                "config": config.to_dict(),
+                "policy": policy.state_dict(),
+                "forward": fwd.state_dict(),
+                "inverse": inv.state_dict(),
+                "history": history,
+                "done": done,
+                "optim": optim.state_dict(),
+            },
+            tmp,
+        )
+        tmp.replace(state_path)  # atomic: a kill mid-write never leaves a truncated state file
+
+    def to_t(x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(x)
+
+    epochs = {"joint": config.epochs_joint, "refine": config.epochs_refine, "align": config.epochs_align}
+    for si, stage in enumerate(STAGES):
+        if done[stage] >= epochs[stage]:
+            continue
+        data = d_mix if stage == "joint" else hq_train
+        if stage == "align":
+            params = list(policy.parameters())
+        elif stage == "refine":
+            params = list(fwd.parameters()) + list(inv.parameters())
+        else:
+            params = list(policy.parameters()) + list(fwd.parameters()) + list(inv.parameters())
+        for mod, trainable in ((policy, stage != "refine"), (fwd, stage != "align"), (inv, stage != "align")):
+            mod.train(trainable)
+            for p in mod.parameters():
+                p.requires_grad_(trainable)
+        optim = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay)
+        if optim_state is not None and done[stage] > 0:
+            optim.load_state_dict(optim_state)
+        optim_state = None
+        starts = data.segment_starts(config.horizon)
+        if stage == "align" and starts.size == 0:
+            msg = f"D_hq has no {config.horizon}-step segments for policy alignment"
+            raise DatasetError(msg)
+        for epoch in range(done[stage], epochs[stage]):
+            rng = np.random.default_rng([config.seed, si, epoch])
+            torch.manual_seed(config.seed * 1_000_003 + si * 1000 + epoch)
+            if stage == "align":
+                n_steps = config.align_steps_per_epoch
+                bs = config.align_batch_size
+            else:
+                bs = config.batch_size
+                n_steps = max(1, len(data) // bs)
+                if config.max_steps_per_epoch:
+                    n_steps = min(n_steps, config.max_steps_per_epoch)
+            perm = rng.permutation(len(data))
+            sums: dict[str, float] = {}
+            bar = _Progress(n_steps, f"{stage} {epoch + 1}/{epochs[stage]}", progress)
+            t0 = time.perf_counter()
+            for step in range(n_steps):
+                terms: dict[str, torch.Tensor] = {}
+                if stage != "align":
+                    rows = perm[(step * bs) % len(data) :][:bs]
+                    s, a, sn = to_t(data.states[rows]), to_t(data.actions[rows]), to_t(data.next_states[rows])
+                    terms["dyn"], terms["inv"], terms["cyc"] = feasibility_losses(fwd, inv, s, a, sn)
+                    loss = config.lambda_dyn * terms["dyn"] if stage == "joint" else terms["dyn"]
+                    loss = loss + config.lambda_inv * terms["inv"] + config.lambda_cyc * terms["cyc"]
+                if stage != "refine":
+                    seg_rows = starts[rng.integers(0, starts.size, size=bs)]
+                    s0, segs, iid = data.segments(config.horizon, seg_rows)
+                    instr = data.instruction_strings(iid)
+                    st0 = to_t(s0)
+                    terms["policy"] = policy.nll(st0, instr, to_t(segs)).mean() / (config.horizon * a_dim)
+                    if stage == "joint":
+                        loss = terms["policy"] + loss
+                    else:
+                        n = config.align_samples_per_component
+                        raw, log_pi = policy.rsample_components(st0, instr, n)
+                        b, m = log_pi.shape
+                        flat = raw.reshape(b * m * n, config.horizon, a_dim)
+                        st_rep = st0.repeat_interleave(m * n, dim=0)
+                        e, _, _ = rollout_energy(fwd, inv, st_rep, flat, w_a)
+                        terms["feas"] = (log_pi.exp() * e.view(b, m, n).mean(-1)).sum(-1).mean()
+                        loss = terms["policy"] + config.lambda_feas * terms["feas"]
+                optim.zero_grad(set_to_none=True)
+                loss.backward()
+                if config.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+                optim.step()
+                terms["total"] = loss.detach()
+                for k, v in terms.items():
+                    sums[k] = sums.get(k, 0.0) + float(v.detach())
+                bar.update(
+                    **{k: float(v.detach()) for k, v in terms.items() if k in ("total", "dyn", "policy", "feas")}
+                )
+            bar.close()
+            row = {
+                "stage": stage,
+                "epoch": epoch,
+                "steps": n_steps,
+                "seconds": time.perf_counter() - t0,
+                **{k: v / n_steps for k, v in sums.items()},
+            }
+            history.append(row)
+            done[stage] = epoch + 1
+            say(
+                f"{stage} epoch {epoch + 1}/{epochs[stage]}: "
+                + ", ".join(f"{k}={v:.4g}" for k, v in row.items() if isinstance(v, float))
+            )
+            save_state(optim)
+            if out is not None:
+                _write_metrics(out, history, None)
+
+    for mod in (policy, fwd, inv):
+        mod.eval()
+        for p in mod.parameters():
+            p.requires_grad_(False)
+    # ---- calibration on held-out high-quality episodes (Sec. III: thresholds of Algorithm 2)
+    scorer = FeasibilityScorer(fwd, inv, config.energy_weights)
+    held_s0, held_segs, _ = hq_held.segments(config.horizon)
+    held_e = _energies_in_chunks(scorer, held_s0, held_segs)
+    tau_e = calibrate_tau_e(held_e, config.tau_e_quantile)
+    disc = one_step_discrepancies(fwd, hq_held.states, hq_held.actions, hq_held.next_states)
+    tau_delta = calibrate_tau_delta(disc, spec, config.tau_delta_quantile)
+    final: dict[str, Any] = dict(evaluate_backbone(fwd, inv, hq_held))
+    final.update(
+        {
+            "tau_e": tau_e,
+            "tau_delta": tau_delta.to_dict(),
+            "heldout_energy_median": float(np.median(held_e)),
+            "heldout_transitions": len(hq_held),
+            "variant": config.variant,
+        }
+    )
+    if d_mix.feasible is not None and (~d_mix.feasible).any() and d_mix.feasible.any():
+        from physreflect_ros.core.evaluation import energy_auroc_dataset
+
+        final["mix_energy_auroc"] = energy_auroc_dataset(scorer, d_mix, config.horizon)
+    metrics = {"history": history, "final": final}
+    ckpt_path = None
+    if out is not None:
+        bundle = CheckpointBundle(
+            state_spec=spec,
+            model_config=mcfg,
+            policy_config=pcfg,
+            norm_stats=stats,
+            forward_state=fwd.state_dict(),
+            inverse_state=inv.state_dict(),
+            policy_state=policy.state_dict(),
+            tau_e=tau_e,
+            tau_delta=tau_delta,
+            variant=config.variant,
+            config=config.to_dict(),
+            metrics=metrics,
+            energy_weights=list(energy_weights(a_dim, config.energy_weights).astype(float)),
+        )
+        ckpt_path = out / "checkpoint.pt"
+        save_checkpoint(ckpt_path, bundle)
+        _write_metrics(out, history, final)
+        _plot_losses(out / "loss_curves.png", history)
+    return Phase1Result(policy, fwd, inv, tau_e, tau_delta, metrics, ckpt_path)
+
+
+def _energies_in_chunks(scorer: Any, states: np.ndarray, segments: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """E_feas of many (state, segment) pairs, chunked to bound memory."""
+    out = [scorer.score(states[i : i + chunk], segments[i : i + chunk]).energies for i in range(0, len(states), chunk)]
+    return np.concatenate(out) if out else np.zeros(0, dtype=np.float32)
+
+
+def _write_metrics(out: Path, history: Sequence[Mapping[str, Any]], final: Mapping[str, Any] | None) -> None:
+    tmp = out / "metrics.json.tmp"
+    tmp.write_text(json.dumps({"history": list(history), "final": final}, indent=2, default=float))
+    tmp.replace(out / "metrics.json")
+
+
+def _plot_losses(path: Path, history: Sequence[Mapping[str, Any]]) -> None:
+    """Loss curves per stage (one point per epoch) as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = ["total", "policy", "dyn", "inv", "cyc", "feas"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    x = np.arange(len(history))
+    for k in keys:
+        ys = [float(r[k]) if k in r else np.nan for r in history]
+        if not all(np.isnan(ys)):
+            ax.plot(x, ys, marker="o", label=k)
+    for i, r in enumerate(history):
+        if i == 0 or r["stage"] != history[i - 1]["stage"]:
+            ax.axvline(i - 0.5, color="gray", lw=0.5)
+            ax.text(i - 0.4, 1.0, str(r["stage"]), transform=ax.get_xaxis_transform(), va="top", fontsize=8)
+    ax.set_xlabel("epoch (all stages)")
+    ax.set_ylabel("loss")
+    ax.set_yscale("symlog", linthresh=1e-3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,52 @@
+"""tau_E / tau_delta quantiles and AUROC against hand-computed values."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from physreflect_ros.core.calibration import TauDelta, auroc, calibrate_tau_delta, calibrate_tau_e
+from physreflect_ros.core.errors import ConfigError, ShapeError
+from physreflect_ros.core.state_spec import StateSpec
+
+
+def test_tau_e_quantile() -> None:
+    e = np.arange(1, 101, dtype=float)  # 1..100
+    assert calibrate_tau_e(e, 0.95) == pytest.approx(95.05)  # numpy linear interpolation
+    assert calibrate_tau_e(e, 1.0) == 100.0
+    assert calibrate_tau_e([1.0, np.inf, 3.0], 0.5) == 2.0  # non-finite energies ignored
+    with pytest.raises(ConfigError):
+        calibrate_tau_e(e, 0.0)
+    with pytest.raises(ShapeError):
+        calibrate_tau_e([np.nan])
+
+
+def test_tau_delta_global_and_blocks() -> None:
+    spec = StateSpec(("a", "b", "c"), {"pos": (0, 2), "flag": (2, 3)})
+    d = np.array([[3, 4, 0], [0, 0, 2], [6, 8, 0]], dtype=float)  # global norms 5, 2, 10
+    td = calibrate_tau_delta(d, spec, quantile=0.5)
+    assert td.global_ == pytest.approx(5.0)
+    assert td.per_block == pytest.approx({"pos": 5.0, "flag": 0.0})
+    ex, parts = td.exceeded(np.array([0, 0, 1.0]), spec)
+    assert ex and parts == ["flag"]
+    ex, parts = td.exceeded(np.array([6, 0, 0.0]), spec)
+    assert parts == ["global", "pos"]
+    scaled = calibrate_tau_delta(d, spec, quantile=0.5, scale=np.array([1, 1, 2.0]))
+    assert scaled.per_block["flag"] == 0.0 and scaled.exceeded(np.array([0, 0, 1.0]), spec)[0]
+    assert TauDelta.from_dict(td.to_dict()) == td
+    with pytest.raises(ShapeError):
+        calibrate_tau_delta(np.zeros((2, 4)), spec)
+
+
+def test_auroc_hand_values() -> None:
+    assert auroc([3, 4], [1, 2]) == 1.0
+    assert auroc([1, 2], [3, 4]) == 0.0
+    # pairs (pos, neg): (1,1) tie .5, (1,2) 0, (3,1) 1, (3,2) 1 -> 2.5 / 4
+    assert auroc([1, 3], [1, 2]) == pytest.approx(0.625)
+    assert auroc([5, 5, 5], [5, 5]) == 0.5
+    rng = np.random.default_rng(0)
+    p, n = rng.normal(1, 1, 50), rng.normal(0, 1, 40)
+    brute = np.mean([(x > y) + 0.5 * (x == y) for x in p for y in n])
+    assert auroc(p, n) == pytest.approx(brute)
+    with pytest.raises(ShapeError):
+        auroc([], [1.0])

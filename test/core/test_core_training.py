@@ -1,0 +1,163 @@
+"""Phase I on the toy system: losses fall, E_feas separates feasible/infeasible, resume, checkpoint."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from physreflect_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from physreflect_ros.core.energy import FeasibilityScorer
+from physreflect_ros.core.errors import CheckpointError, ConfigError, DatasetError
+from physreflect_ros.core.evaluation import energy_auroc, evaluate_backbone
+from physreflect_ros.core.state_spec import StateSpec
+from physreflect_ros.core.toy import ToyConfig, make_toy_dataset, toy_segments, toy_state_spec
+from physreflect_ros.core.training import Phase1Config, TransitionDataset, train_phase1
+
+TOY = ToyConfig()
+
+
+def small_config(**kw: object) -> Phase1Config:
+    base = dict(
+        horizon=4,
+        batch_size=128,
+        epochs_joint=5,
+        epochs_refine=3,
+        epochs_align=1,
+        align_steps_per_epoch=5,
+        hidden=(64, 64),
+        policy_hidden=(64, 64),
+        n_components=3,
+        text_dim=16,
+    )
+    base.update(kw)
+    return Phase1Config.from_dict(base)
+
+
+@pytest.fixture(scope="module")
+def toy_data() -> tuple[TransitionDataset, TransitionDataset]:
+    rng = np.random.default_rng(0)
+    return make_toy_dataset(160, TOY, rng, random_fraction=0.4), make_toy_dataset(100, TOY, rng)
+
+
+@pytest.fixture(scope="module")
+def trained(toy_data: tuple[TransitionDataset, TransitionDataset], tmp_path_factory: pytest.TempPathFactory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("run")
+    return train_phase1(small_config(), toy_data[0], toy_data[1], toy_state_spec(), out, progress=False), out
+
+
+def test_losses_decrease_and_artifacts(trained) -> None:
+    res, out = trained
+    hist = res.metrics["history"]
+    joint = [r for r in hist if r["stage"] == "joint"]
+    assert joint[-1]["dyn"] < joint[0]["dyn"] and joint[-1]["policy"] < joint[0]["policy"]
+    assert joint[-1]["cyc"] < joint[0]["cyc"]
+    assert [r["stage"] for r in hist] == ["joint"] * 5 + ["refine"] * 3 + ["align"]
+    assert "feas" in hist[-1]
+    assert (out / "loss_curves.png").stat().st_size > 0
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["final"]["variant"] == "full" and saved["final"]["tau_e"] == pytest.approx(res.tau_e)
+
+
+def test_cycle_trained_energy_separates_feasible(trained) -> None:
+    res, _ = trained
+    rng = np.random.default_rng(5)
+    sc = FeasibilityScorer(res.forward_model, res.inverse_model)
+    ok, bad = toy_segments(200, 4, TOY, rng, feasible=True), toy_segments(200, 4, TOY, rng, feasible=False)
+    assert energy_auroc(sc, ok, bad) > 0.95
+    assert res.metrics["final"]["mix_energy_auroc"] > 0.9
+    # tau_E sits above typical feasible energies and below infeasible ones
+    e_ok, e_bad = sc.score(ok[0], ok[1]).energies, sc.score(bad[0], bad[1]).energies
+    assert np.mean(e_ok <= res.tau_e) > 0.5 and np.mean(e_bad > res.tau_e) > 0.9
+
+
+def test_checkpoint_round_trip_and_layout_refusal(trained, tmp_path: Path, toy_data) -> None:
+    res, out = trained
+    spec = toy_state_spec()
+    b = load_checkpoint(out / "checkpoint.pt", spec, expected_variant="full")
+    raw = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert raw["state_digest"] == spec.digest
+    f, pol = b.build_forward(), b.build_policy()
+    s = toy_data[1].states[:5]
+    a = toy_data[1].actions[:5]
+    with torch.no_grad():
+        torch.testing.assert_close(
+            f(torch.from_numpy(s), torch.from_numpy(a)), res.forward_model(torch.from_numpy(s), torch.from_numpy(a))
+        )
+    x = pol.sample(s[0], "move left", k=3, horizon=4, rng=np.random.default_rng(0))
+    y = res.policy.sample(s[0], "move left", k=3, horizon=4, rng=np.random.default_rng(0))
+    np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    assert b.tau_e == pytest.approx(res.tau_e) and b.tau_delta == res.tau_delta
+    np.testing.assert_allclose(b.norm_stats.action_std, res.forward_model.a_std.numpy())
+    # re-save / re-load keeps everything
+    p2 = save_checkpoint(tmp_path / "again.pt", b)
+    b2 = load_checkpoint(p2, spec)
+    assert b2.metrics["final"]["variant"] == "full" and b2.policy_config == b.policy_config
+    other = StateSpec(tuple(f"q{i}" for i in range(spec.dim)))
+    with pytest.raises(CheckpointError, match="layout mismatch at field 0"):
+        load_checkpoint(out / "checkpoint.pt", other)
+    with pytest.raises(CheckpointError, match="'ct'"):
+        load_checkpoint(out / "checkpoint.pt", spec, expected_variant="ct")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_ct_variant_resume_and_config_validation(toy_data, tmp_path: Path) -> None:
+    cfg = small_config(lambda_cyc=0.0, epochs_joint=2, epochs_refine=1, epochs_align=0, max_steps_per_epoch=5)
+    assert cfg.variant == "ct"
+    spec = toy_state_spec()
+    mix, hq = toy_data
+    first = train_phase1(cfg, mix, hq, spec, tmp_path, progress=False)
+    assert load_checkpoint(tmp_path / "checkpoint.pt", spec).variant == "ct"
+    # a rerun finds every epoch done and continues (here: nothing left) without retraining
+    again = train_phase1(cfg, mix, hq, spec, tmp_path, progress=False)
+    assert again.metrics["history"] == first.metrics["history"]
+    longer = small_config(lambda_cyc=0.0, epochs_joint=3, epochs_refine=1, epochs_align=0, max_steps_per_epoch=5)
+    with pytest.raises(ConfigError, match="different config"):
+        train_phase1(longer, mix, hq, spec, tmp_path, progress=False)
+    with pytest.raises(ConfigError, match="unknown Phase1Config keys"):
+        Phase1Config.from_dict({"epochs": 3})
+    with pytest.raises(ConfigError, match="lr"):
+        Phase1Config(lr=0.0)
+    m = evaluate_backbone(first.forward_model, first.inverse_model, hq)
+    assert set(m) == {"forward_mse", "inverse_mse", "cycle_error"}
+
+
+def test_resume_after_interruption_matches(toy_data, tmp_path: Path) -> None:
+    mix, hq = toy_data
+    spec = toy_state_spec()
+    full_cfg = small_config(epochs_joint=2, epochs_refine=0, epochs_align=0, max_steps_per_epoch=4)
+    ref = train_phase1(full_cfg, mix, hq, spec, tmp_path / "ref", progress=False)
+    # simulate a run killed after epoch 1: keep a state file that records one finished epoch
+    part = small_config(epochs_joint=1, epochs_refine=0, epochs_align=0, max_steps_per_epoch=4)
+    train_phase1(part, mix, hq, spec, tmp_path / "cut", progress=False)
+    state = torch.load(tmp_path / "cut" / "train_state.pt", weights_only=True)
+    state["config"] = full_cfg.to_dict()
+    torch.save(state, tmp_path / "cut" / "train_state.pt")
+    resumed = train_phase1(full_cfg, mix, hq, spec, tmp_path / "cut", progress=False)
+    assert len(resumed.metrics["history"]) == 2
+    assert resumed.metrics["history"][1]["total"] == pytest.approx(ref.metrics["history"][1]["total"], rel=1e-4)
+
+
+def test_dataset_segments_and_validation(tmp_path: Path) -> None:
+    ds = TransitionDataset(
+        states=np.arange(12, dtype=np.float32).reshape(6, 2),
+        actions=np.zeros((6, 7)),
+        next_states=np.arange(12, dtype=np.float32).reshape(6, 2) + 1,
+        episode_ids=[0, 0, 0, 1, 1, 1],
+        step_ids=[0, 1, 2, 0, 1, 3],
+        instructions=("x",),
+    )
+    np.testing.assert_array_equal(ds.segment_starts(2), [0, 1, 3])  # 4->5 skips step 2
+    s0, seg, _ = ds.segments(2)
+    assert seg.shape == (3, 2, 7) and s0[2, 0] == 6
+    ds.save_npz(tmp_path / "d.npz", StateSpec(("a", "b")))
+    back, spec = ds.load_npz(tmp_path / "d.npz")
+    assert spec is not None and spec.field_names == ("a", "b")
+    np.testing.assert_array_equal(back.states, ds.states)
+    with pytest.raises(DatasetError, match="actions must be"):
+        TransitionDataset(np.zeros((3, 2)), np.zeros((2, 7)), np.zeros((3, 2)), [0, 0, 0], [0, 1, 2])

@@ -1,0 +1,139 @@
+"""Built-in mixture policy: instruction/guidance conditioning, temperature, horizons, bounds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from physreflect_ros.core.normalization import NormStats
+from physreflect_ros.core.toy import REDUCE, ToyConfig, make_toy_dataset
+from physreflect_ros.policies.base import PolicyBackend
+from physreflect_ros.policies.builtin import BuiltinPolicy, PolicyConfig
+from physreflect_ros.policies.errors import PolicyConfigError, PolicyError, PolicyInputError
+from physreflect_ros.policies.text import HashedTextEncoder, feature_ids, tokenize
+
+H = 4
+
+
+@pytest.fixture(scope="module")
+def trained_policy() -> tuple[BuiltinPolicy, np.ndarray]:
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    ds = make_toy_dataset(150, ToyConfig(n_extra=0), np.random.default_rng(0), reduce_fraction=0.4)
+    stats = NormStats.fit(ds.states, ds.actions, ds.next_states)
+    pol = BuiltinPolicy(PolicyConfig(ds.state_dim, horizon=H, n_components=3, hidden=(64, 64), text_dim=16), stats)
+    opt = torch.optim.Adam(pol.parameters(), lr=3e-3)
+    starts = ds.segment_starts(H)
+    rng = np.random.default_rng(1)
+    first = last = 0.0
+    for step in range(300):
+        s0, seg, iid = ds.segments(H, starts[rng.integers(0, starts.size, 128)])
+        loss = pol.nll(torch.from_numpy(s0), ds.instruction_strings(iid), torch.from_numpy(seg)).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = float(loss.detach()) if step == 0 else first
+        last = float(loss.detach())
+    assert last < first
+    return pol, ds.states[0]
+
+
+def test_protocol_and_shapes(trained_policy) -> None:
+    pol, s = trained_policy
+    assert isinstance(pol, PolicyBackend)
+    out = pol.sample(s, "move left", k=5, horizon=H, rng=np.random.default_rng(0))
+    assert out.shape == (5, H, 7) and out.dtype == np.float32
+    assert pol.default_horizon == H and pol.action_dim == 7 and pol.default_k == 16
+    pol.reset()
+
+
+def test_instruction_changes_distribution(trained_policy) -> None:
+    pol, s = trained_policy
+    rng = np.random.default_rng(0)
+    left = pol.sample(s, "move left", k=200, horizon=H, rng=rng)
+    right = pol.sample(s, "move right", k=200, horizon=H, rng=rng)
+    assert left[:, :, 1].mean() < -0.15 and right[:, :, 1].mean() > 0.15
+
+
+def test_guidance_token_changes_distribution(trained_policy) -> None:
+    pol, s = trained_policy
+    rng = np.random.default_rng(0)
+    plain = pol.sample(s, "move right", k=200, horizon=H, rng=rng)
+    guided = pol.sample(s, f"move right {REDUCE}", k=200, horizon=H, rng=rng)
+    assert abs(guided[:, :, 1].mean()) < 0.6 * abs(plain[:, :, 1].mean())
+
+
+def test_temperature(trained_policy) -> None:
+    pol, s = trained_policy
+    greedy = pol.sample(s, "lift up", k=4, horizon=H, temperature=0.0, rng=np.random.default_rng(0))
+    np.testing.assert_allclose(greedy, np.repeat(greedy[:1], 4, 0))
+    cold = pol.sample(s, "lift up", k=300, horizon=H, temperature=0.2, rng=np.random.default_rng(1))
+    hot = pol.sample(s, "lift up", k=300, horizon=H, temperature=2.0, rng=np.random.default_rng(1))
+    assert cold[:, :, :6].std(0).mean() < hot[:, :, :6].std(0).mean()
+    a = pol.sample(s, "lift up", k=3, horizon=H, rng=np.random.default_rng(7))
+    b = pol.sample(s, "lift up", k=3, horizon=H, rng=np.random.default_rng(7))
+    np.testing.assert_array_equal(a, b)
+
+
+def test_horizon_truncate_repeat_requery(trained_policy) -> None:
+    pol, s = trained_policy
+    full = pol.sample(s, "move left", k=3, horizon=H, rng=np.random.default_rng(0))
+    short = pol.sample(s, "move left", k=3, horizon=2, rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(short, full[:, :2])
+    long = pol.sample(s, "move left", k=3, horizon=H + 3, rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(long[:, :H], full)
+    np.testing.assert_array_equal(long[:, H:], np.repeat(full[:, -1:], 3, 1))
+    with pytest.raises(PolicyInputError, match="dynamics"):
+        pol.sample(s, "move left", k=3, horizon=H + 1, extend="requery")
+    calls: list[tuple[int, ...]] = []
+
+    def dyn(states: np.ndarray, segs: np.ndarray) -> np.ndarray:
+        calls.append(segs.shape)
+        return states + 0.01
+
+    pol.dynamics = dyn
+    try:
+        rq = pol.sample(s, "move left", k=3, horizon=2 * H + 1, extend="requery", rng=np.random.default_rng(0))
+    finally:
+        pol.dynamics = None
+    assert rq.shape == (3, 2 * H + 1, 7) and calls == [(3, H, 7), (3, H, 7)]
+
+
+def test_bounds_clip_and_input_errors() -> None:
+    cfg = PolicyConfig(
+        3,
+        horizon=2,
+        hidden=(8,),
+        text_dim=4,
+        n_buckets=64,
+        action_low=(-0.1,) * 6 + (0.0,),
+        action_high=(0.1,) * 6 + (1.0,),
+    )
+    stats = NormStats(np.zeros(3), np.ones(3), np.zeros(7), np.full(7, 10.0), np.zeros(3), np.ones(3))
+    pol = BuiltinPolicy(cfg, stats)
+    out = pol.sample(np.zeros(3), "x", k=50, horizon=2, temperature=3.0, rng=np.random.default_rng(0))
+    assert out[:, :, :6].max() <= 0.1 and out[:, :, :6].min() >= -0.1
+    assert out[:, :, 6].min() >= 0.0 and out[:, :, 6].max() <= 1.0
+    with pytest.raises(PolicyInputError, match="state must have shape"):
+        pol.sample(np.zeros(4), "x", k=1, horizon=2)
+    with pytest.raises(PolicyInputError, match="k"):
+        pol.sample(np.zeros(3), "x", k=0, horizon=2)
+    with pytest.raises(PolicyInputError, match="temperature"):
+        pol.sample(np.zeros(3), "x", k=1, horizon=2, temperature=-1)
+    with pytest.raises(PolicyConfigError, match="action bounds"):
+        PolicyConfig(3, action_low=(0.0,))
+    assert issubclass(PolicyConfigError, PolicyError)
+
+
+def test_tokenizer_and_encoder() -> None:
+    assert tokenize("Move LEFT [reduce_force]") == (["move", "left"], ["[reduce_force]"])
+    t1, g1 = feature_ids("move left [reduce_force]", 4096)
+    t2, g2 = feature_ids("move left", 4096)
+    assert t1 == t2 and len(g1) == 1 and g2 == []
+    assert feature_ids("move left", 4096) == (t2, g2)  # stable across calls (CRC32, not hash())
+    enc = HashedTextEncoder(8, 512)
+    e = enc(["move left", "move left [reduce_force]", ""])
+    assert e.shape == (3, 16)
+    torch.testing.assert_close(e[0, :8], e[1, :8])
+    assert torch.all(e[0, 8:] == 0) and not torch.all(e[1, 8:] == 0)
