@@ -96,6 +96,114 @@ def hold_segment(horizon: int, action_dim: int = 7, gripper: float | None = None
     return seg
 
 
+class Selector:
+    """Algorithm 2's sample-score-resample decision, one attempt at a time.
+
+    The in-process loop (select_candidate) and the feasibility_scorer node (which receives each
+    attempt as a CandidateSet message) both drive this one object, so the graph and the in-process
+    runner choose the same segment for the same candidates.
+    """
+
+    def __init__(self, config: SelectionConfig, *, hold: np.ndarray | None = None) -> None:
+        self.config = config
+        self.hold = hold
+        self.energies: list[np.ndarray] = []
+        self.attempts = 0
+        self._best: tuple[float, int, int, np.ndarray, np.ndarray] | None = None
+        self.result: SelectionResult | None = None
+
+    @property
+    def scores_all(self) -> bool:
+        """False when only the first candidate is scored (feasibility selection off)."""
+        return self.config.feasibility
+
+    def offer(self, candidates: np.ndarray, result: EnergyResult | None) -> SelectionResult | None:
+        """Take the next attempt's candidates and their energies; return the decision or None to resample.
+
+        With feasibility off, `result` scores candidates[:1] only (or is None without a scorer).
+        """
+        if self.result is not None:
+            msg = "this selection is already decided; start a new Selector for the next step"
+            raise SelectionError(msg)
+        attempt = self.attempts
+        cands = _checked(candidates, attempt)
+        self.attempts += 1
+        if not self.config.feasibility:
+            self.result = SelectionResult(
+                segment=cands[0].copy(),
+                index=0,
+                attempt=0,
+                attempts=1,
+                energies=[] if result is None else [result.energies.copy()],
+                energy=math.nan if result is None else float(result.energies[0]),
+                feasible=True,
+                fallback=None,
+                predicted_states=None if result is None else result.predicted_states[0].copy(),
+            )
+            return self.result
+        if result is None:
+            msg = "feasibility selection is on but no scorer was given"
+            raise SelectionError(msg)
+        e = np.asarray(result.energies, dtype=np.float64)
+        if e.shape != (cands.shape[0],):
+            msg = f"attempt {attempt}: expected {cands.shape[0]} energies, got shape {e.shape}"
+            raise SelectionError(msg)
+        self.energies.append(result.energies.copy())
+        # a NaN energy (diverged rollout) must never win the argmin
+        e = np.where(np.isfinite(e), e, np.inf)
+        i = int(np.argmin(e))
+        if self._best is None or e[i] < self._best[0]:
+            self._best = (float(e[i]), attempt, i, cands[i].copy(), result.predicted_states[i].copy())
+        if e[i] <= self.config.tau_e:
+            self.result = SelectionResult(
+                cands[i].copy(), i, attempt, attempt + 1, self.energies, float(e[i]), True, None,
+                result.predicted_states[i].copy(),
+            )
+            return self.result
+        if attempt < self.config.max_resamples:
+            return None
+        return None if self.config.fallback is Fallback.HOLD else self._relax()
+
+    def _relax(self) -> SelectionResult:
+        best = self._best
+        if best is None:  # unreachable: offer() sets it before any fallback
+            msg = "no attempt was scored"
+            raise SelectionError(msg)
+        self.result = SelectionResult(
+            best[3], best[2], best[1], self.attempts, self.energies, best[0], False, Fallback.RELAX, best[4]
+        )
+        return self.result
+
+    @property
+    def needs_hold(self) -> bool:
+        """True when every attempt failed and the hold fallback must be scored and executed."""
+        return (
+            self.result is None
+            and self.config.feasibility
+            and self.config.fallback is Fallback.HOLD
+            and self.attempts > self.config.max_resamples
+        )
+
+    def hold_segment_for(self, horizon: int, action_dim: int) -> np.ndarray:
+        """The hold segment the fallback executes (checked against the candidates' shape)."""
+        seg = np.asarray(self.hold if self.hold is not None else hold_segment(horizon, action_dim), dtype=np.float32)
+        if seg.shape != (horizon, action_dim):
+            msg = f"hold segment must have shape {(horizon, action_dim)}, got {seg.shape}"
+            raise SelectionError(msg)
+        return seg
+
+    def offer_hold(self, segment: np.ndarray, result: EnergyResult) -> SelectionResult:
+        """Decide the hold fallback with the hold segment's own energy and prediction."""
+        if not self.needs_hold:
+            msg = "offer_hold is only valid after every attempt failed under the hold fallback"
+            raise SelectionError(msg)
+        self.result = SelectionResult(
+            np.asarray(segment, dtype=np.float32).copy(), -1, -1, self.attempts, self.energies,
+            float(result.energies[0]), False, Fallback.HOLD, result.predicted_states[0].copy(),
+        )
+        return self.result
+
+
 def select_candidate(
     state: np.ndarray,
     sampler: Sampler,
@@ -105,72 +213,21 @@ def select_candidate(
     hold: np.ndarray | None = None,
 ) -> SelectionResult:
     """Run Algorithm 2's sample-score-resample loop and return the executed segment."""
-    first = _checked(sampler(0), 0)
-    if not config.feasibility:
-        res = scorer.score(state, first[:1]) if scorer is not None else None
-        return SelectionResult(
-            segment=first[0].copy(),
-            index=0,
-            attempt=0,
-            attempts=1,
-            energies=[] if res is None else [res.energies.copy()],
-            energy=math.nan if res is None else float(res.energies[0]),
-            feasible=True,
-            fallback=None,
-            predicted_states=None if res is None else res.predicted_states[0].copy(),
-        )
-    if scorer is None:
-        msg = "feasibility selection is on but no scorer was given"
-        raise SelectionError(msg)
-    energies: list[np.ndarray] = []
-    best: tuple[float, int, int, np.ndarray, np.ndarray] | None = None
-    cands = first
-    for attempt in range(config.max_resamples + 1):
-        if attempt > 0:
-            cands = _checked(sampler(attempt), attempt)
-        res = scorer.score(state, cands)
-        e = np.asarray(res.energies, dtype=np.float64)
-        energies.append(res.energies.copy())
-        # a NaN energy (diverged rollout) must never win the argmin
-        e = np.where(np.isfinite(e), e, np.inf)
-        i = int(np.argmin(e))
-        if best is None or e[i] < best[0]:
-            best = (float(e[i]), attempt, i, cands[i].copy(), res.predicted_states[i].copy())
-        if e[i] <= config.tau_e:
-            return SelectionResult(
-                cands[i].copy(),
-                i,
-                attempt,
-                attempt + 1,
-                energies,
-                float(e[i]),
-                True,
-                None,
-                res.predicted_states[i].copy(),
-            )
-    if best is None:  # unreachable: the loop runs at least once
-        msg = "no attempt was scored"
-        raise SelectionError(msg)
-    attempts = config.max_resamples + 1
-    if config.fallback is Fallback.RELAX:
-        return SelectionResult(best[3], best[2], best[1], attempts, energies, best[0], False, Fallback.RELAX, best[4])
-    seg = hold if hold is not None else hold_segment(cands.shape[1], cands.shape[2])
-    seg = np.asarray(seg, dtype=np.float32)
-    if seg.shape != cands.shape[1:]:
-        msg = f"hold segment must have shape {cands.shape[1:]}, got {seg.shape}"
-        raise SelectionError(msg)
-    hres = scorer.score(state, seg[None])
-    return SelectionResult(
-        seg.copy(),
-        -1,
-        -1,
-        attempts,
-        energies,
-        float(hres.energies[0]),
-        False,
-        Fallback.HOLD,
-        hres.predicted_states[0].copy(),
-    )
+    selector = Selector(config, hold=hold)
+    attempt = 0
+    while True:
+        cands = _checked(sampler(attempt), attempt)
+        scored = cands if selector.scores_all else cands[:1]
+        decided = selector.offer(cands, None if scorer is None else scorer.score(state, scored))
+        if decided is not None:
+            return decided
+        if selector.needs_hold:
+            if scorer is None:  # unreachable: feasibility without a scorer raised in offer()
+                msg = "no scorer for the hold segment"
+                raise SelectionError(msg)
+            seg = selector.hold_segment_for(cands.shape[1], cands.shape[2])
+            return selector.offer_hold(seg, scorer.score(state, seg[None]))
+        attempt += 1
 
 
 class Variant(enum.StrEnum):

@@ -1,0 +1,189 @@
+"""The in-process runner: one episode on the simulated arm, the same core calls as the ROS graph.
+
+Per decision step (Algorithm 2): s_t = P(o_{1:t}, l) -> [policy] sample K candidates conditioned on
+l (+) g -> score E_feas, select / resample -> execute `execute_steps` actions -> s_{t+1} -> delta_t
+vs tau_delta -> guidance g. Or, for data collection, the scripted (or noisy) expert acts. Every step
+becomes one Transition record (graph.records), handed to `sink` (e.g. a BagWriter) together with
+the per-step decision messages when `sink_decisions` is set.
+
+Episodes are identified by (task, seed): the scene, the instruction and the disturbance schedule
+are functions of the seed alone, so every variant sees the same initial conditions.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from physreflect_ros.core.controller import Controller
+from physreflect_ros.graph.records import TRANSITION_TYPE, transition_record
+
+# sink(topic, typename, plain, stamp_ns)
+Sink = Callable[[str, str, dict[str, Any], int], None]
+TRANSITION_TOPIC = "/physreflect/transition"
+SOURCES = ("policy", "expert", "noisy_expert")
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of one episode."""
+
+    task: str
+    seed: int
+    episode_id: int
+    source: str
+    variant: str
+    instruction: str
+    success: bool = False
+    steps: int = 0
+    stage_names: tuple[str, ...] = ()
+    stages_done: list[bool] = field(default_factory=list)
+    resamples: int = 0
+    reflections: int = 0
+    discrepancies: int = 0
+    infeasible_steps: int = 0  # executed with energy above tau_E (relax/hold fallback)
+    clamped_steps: int = 0
+    events: list[dict[str, Any]] = field(default_factory=list)
+    failed: bool = False
+    wall_s: float = 0.0
+    decision_ms: list[float] = field(default_factory=list)
+    energies: list[float] = field(default_factory=list)
+    delta_norms: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready summary (no per-step lists)."""
+        return {
+            "task": self.task, "seed": self.seed, "episode_id": self.episode_id, "source": self.source,
+            "variant": self.variant, "success": self.success, "steps": self.steps,
+            "stages": dict(zip(self.stage_names, self.stages_done, strict=False)),
+            "resamples": self.resamples, "reflections": self.reflections, "discrepancies": self.discrepancies,
+            "infeasible_steps": self.infeasible_steps, "clamped_steps": self.clamped_steps,
+            "disturbances": [f"{e['kind']}@{e['step']}" for e in self.events if e.get("kind") != "stage"],
+            "wall_s": round(self.wall_s, 4),
+            "decision_ms_median": float(np.median(self.decision_ms)) if self.decision_ms else math.nan,
+        }
+
+
+def run_episode(
+    task: str,
+    seed: int,
+    *,
+    source: str = "policy",
+    controller: Controller | None = None,
+    disturbances: Any = None,
+    episode_id: int = 0,
+    max_steps: int | None = None,
+    sink: Sink | None = None,
+    record_sim_state: bool = True,
+    expert_rng: np.random.Generator | None = None,
+    mjcf_path: str | None = None,
+) -> EpisodeResult:
+    """Run one episode in-process and return its result; each step's Transition goes to `sink`."""
+    from physreflect_ros.sim.env import make_env
+
+    if source not in SOURCES:
+        msg = f"source must be one of {SOURCES}, got {source!r}"
+        raise ValueError(msg)
+    if source == "policy" and controller is None:
+        msg = "source 'policy' needs a Controller"
+        raise ValueError(msg)
+    t0 = time.perf_counter()
+    env = make_env(task, seed, disturbances, mjcf_path)
+    env.reset()
+    expert = None
+    if source != "policy":
+        rng = expert_rng if expert_rng is not None else np.random.default_rng(seed)
+        expert = env.expert(rng=rng, noisy=source == "noisy_expert")
+    variant = controller.config.variant if controller is not None else "expert"
+    if controller is not None:
+        controller.start_episode(seed, env.instruction)
+    res = EpisodeResult(task, seed, episode_id, source, variant if source == "policy" else source,
+                        env.instruction, stage_names=tuple(env.stages))
+    limit = env.max_steps if max_steps is None else min(max_steps, env.max_steps)
+    digest = env.state_spec.digest
+    s_t = env.abstract_state()
+    step = 0
+    done = False
+    while not done and env.step_count < limit:
+        sim_state = env.get_sim_state() if record_sim_state else None
+        td = time.perf_counter()
+        decision = None
+        if source == "policy":
+            decision = controller.decide(s_t, step)  # type: ignore[union-attr]
+            seg = decision.selection.segment
+            n = min(controller.config.execute_steps, seg.shape[0])  # type: ignore[union-attr]
+            commanded = np.asarray(seg[:n], dtype=np.float32)
+            # guidance changes only between steps, so every attempt of a step shares one instruction
+            instruction, token = decision.requests[-1].instruction, decision.requests[-1].guidance_token
+        else:
+            # float32 like every action that crosses a topic, so a replay executes the same numbers
+            commanded = np.asarray(expert.act(env), dtype=np.float32)[None]  # type: ignore[union-attr]
+            instruction, token = env.instruction, ""
+        res.decision_ms.append((time.perf_counter() - td) * 1e3)
+        applied, clamped = [], False
+        stage_before = env.completed
+        out = None
+        for a in commanded:
+            out = env.step(a.astype(np.float64))
+            applied.append(np.asarray(out.info["action_applied"], dtype=np.float32))
+            clamped |= bool(out.clamped)
+            res.events.extend(e for e in out.info["events"] if e.get("kind") != "stage")
+            if out.done:
+                break
+        if out is None:  # unreachable: commanded always has at least one row
+            msg = "no action was executed"
+            raise RuntimeError(msg)
+        s_next = env.abstract_state()
+        stage_advanced = env.completed > stage_before
+        energy, tau_e, attempts = math.nan, math.inf, 1
+        s_hat = None
+        d = None
+        reflection = None
+        if decision is not None and controller is not None:
+            sel = decision.selection
+            energy, tau_e, attempts = sel.energy, controller.tau_e, sel.attempts
+            s_hat = controller.predicted_next(sel.predicted_states)
+            d, reflection = controller.reflect(s_t, sel.segment, s_next, s_hat, instruction)
+            controller.after_step(stage_advanced, reflection)
+            res.resamples += attempts - 1
+            res.infeasible_steps += int(not sel.feasible)
+        res.reflections += int(reflection is not None)
+        res.discrepancies += int(d is not None and d.exceeded)
+        res.clamped_steps += int(clamped)
+        if not math.isnan(energy):
+            res.energies.append(energy)
+        if d is not None:
+            res.delta_norms.append(d.norm)
+        done = bool(out.done)
+        rec = transition_record(
+            stamp_ns=time.time_ns(), episode_id=episode_id, step_id=step, task=task, variant=res.variant,
+            source=source, s_t=s_t, actions=np.stack(applied), commanded_actions=commanded[: len(applied)],
+            s_next=s_next, s_hat_next=s_hat, delta_norm=d.norm if d else math.nan,
+            tau_delta=controller.tau_delta.global_ if controller is not None and controller.tau_delta else math.nan,
+            exceeded=d.exceeded if d else None, energy=energy, tau_e=tau_e, attempts=attempts,
+            reflection_triggered=reflection is not None, instruction=instruction, guidance_token=token,
+            stage_index=out.stage, stage_name=out.stage_name, stage_advanced=stage_advanced,
+            success=out.success, done=done, clamped=clamped, diagnostics=out.info["diagnostics"],
+            sim_state=sim_state, layout_digest=digest,
+        )
+        if sink is not None:
+            sink(TRANSITION_TOPIC, TRANSITION_TYPE, rec, rec_stamp(rec))
+        res.success = bool(out.success)
+        res.failed = bool(out.info.get("failed", False))
+        res.stages_done = list(out.info["stage_success"])
+        s_t = s_next
+        step += 1
+    res.steps = step
+    res.wall_s = time.perf_counter() - t0
+    return res
+
+
+def rec_stamp(rec: dict[str, Any]) -> int:
+    """A record's header stamp in ns."""
+    st = rec["header"]["stamp"]
+    return int(st["sec"]) * 1_000_000_000 + int(st["nanosec"])
