@@ -13,3 +13,9 @@ float32 energy                  # E_feas of the chosen candidate (NaN when not s
 int32 candidate_index           # index of the chosen candidate in its CandidateSet (-1: none)
 uint32 attempt                  # attempt that produced it
 float32[] predicted_next_state  # shape (D,): s_hat after execute_steps actions, from F (empty when not scored)
+uint32 attempts                 # sampling attempts at this step (1 = no resample)
+bool feasible                   # energy <= tau_e (true when not scored)
+float32 tau_e                   # feasibility threshold in force
+string fallback                 # "" normal; "relax" or "hold" when no attempt was feasible
+string instruction              # instruction the segment was sampled with (l or l (+) g)
+string guidance_token           # guidance token in force when it was sampled ("" none)

@@ -5,7 +5,9 @@
 std_msgs/Header header          # stamp: observation time; frame_id: arm base frame
 uint32 episode_id               # episode
 uint32 step_id                  # control steps executed so far in the episode (0 = just reset)
+int32 decision_step             # decision step t this observation starts; -1 inside a multi-action segment
 string task                     # task name
+string instruction              # the episode's language instruction l (from the task's templates)
 float64 sim_time                # simulator time, s (robot clock on hardware)
 float64[] qpos                  # shape (7,): joint positions, rad
 float64[] qvel                  # shape (7,): joint velocities, rad/s

@@ -9,6 +9,7 @@ uint32 k                        # number of candidates K
 uint32 horizon                  # segment length H (actions per candidate)
 uint32 action_dim               # action dimension (7: dx dy dz m, droll dpitch dyaw rad, gripper [0,1])
 float32[] actions               # shape (K, H, action_dim), row-major; units as action_dim says
+float32[] state                 # shape (D,): the abstract state s_t the candidates were sampled for
 string instruction              # the instruction the candidates were conditioned on: l, or l (+) g
 string guidance_token           # the guidance token appended to l ("" when none)
 float32 temperature             # sampling temperature used (1.0 = nominal)

@@ -24,6 +24,7 @@ bool feasible                   # energy <= tau_e
 uint32 attempts                 # sampling attempts at this step (1 = no resample)
 bool discrepancy                # delta_norm > tau_delta
 bool reflection_triggered       # a Guidance was issued after this step
+string new_guidance_token       # the token issued after this step ("" none): in force from the next step
 string instruction              # instruction in force when the segment was sampled (l or l (+) g)
 string guidance_token           # guidance token in force when sampled ("" none)
 uint8 stage_index               # stage after the step

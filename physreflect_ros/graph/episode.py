@@ -159,14 +159,17 @@ def run_episode(
             res.energies.append(energy)
         if d is not None:
             res.delta_norms.append(d.norm)
-        done = bool(out.done)
+        # the step limit ends the episode like the task's own cap does (the graph's driver does the same)
+        done = bool(out.done) or env.step_count >= limit
         rec = transition_record(
             stamp_ns=time.time_ns(), episode_id=episode_id, step_id=step, task=task, variant=res.variant,
             source=source, s_t=s_t, actions=np.stack(applied), commanded_actions=commanded[: len(applied)],
             s_next=s_next, s_hat_next=s_hat, delta_norm=d.norm if d else math.nan,
             tau_delta=controller.tau_delta.global_ if controller is not None and controller.tau_delta else math.nan,
             exceeded=d.exceeded if d else None, energy=energy, tau_e=tau_e, attempts=attempts,
-            reflection_triggered=reflection is not None, instruction=instruction, guidance_token=token,
+            reflection_triggered=reflection is not None,
+            new_guidance_token=reflection.token if reflection is not None else "",
+            instruction=instruction, guidance_token=token,
             stage_index=out.stage, stage_name=out.stage_name, stage_advanced=stage_advanced,
             success=out.success, done=done, clamped=clamped, diagnostics=out.info["diagnostics"],
             sim_state=sim_state, layout_digest=digest,
@@ -187,3 +190,11 @@ def rec_stamp(rec: dict[str, Any]) -> int:
     """A record's header stamp in ns."""
     st = rec["header"]["stamp"]
     return int(st["sec"]) * 1_000_000_000 + int(st["nanosec"])
+
+
+def episode_seed(base_seed: int, task: str, index: int) -> int:
+    """Seed of episode `index` of `task` in a run with `base_seed`: the same for every variant (paired)."""
+    from physreflect_ros.sim.perception import TASK_NAMES
+
+    t = TASK_NAMES.index(task) if task in TASK_NAMES else sum(map(ord, task))
+    return int(np.random.SeedSequence([int(base_seed) & 0xFFFFFFFF, t, int(index)]).generate_state(1)[0] % (2**31))

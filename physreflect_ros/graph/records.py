@@ -59,6 +59,7 @@ def transition_record(
     tau_e: float = math.inf,
     attempts: int = 1,
     reflection_triggered: bool = False,
+    new_guidance_token: str = "",
     instruction: str = "",
     guidance_token: str = "",
     stage_index: int = 0,
@@ -104,6 +105,7 @@ def transition_record(
             not math.isnan(delta_norm) and not math.isnan(tau_delta) and delta_norm > tau_delta
         ),
         "reflection_triggered": bool(reflection_triggered),
+        "new_guidance_token": new_guidance_token,
         "instruction": instruction,
         "guidance_token": guidance_token,
         "stage_index": int(stage_index),

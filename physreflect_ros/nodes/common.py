@@ -124,3 +124,8 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
             node.destroy_node()
         rclpy.try_shutdown()
     return code
+
+
+def stamp_now(node: Node) -> Any:
+    """builtin_interfaces/Time of the node's clock now."""
+    return node.get_clock().now().to_msg()

@@ -19,14 +19,13 @@ import numpy as np
 from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.sim import disturbances as dist
 from physreflect_ros.sim.errors import ActionError, ConfigError, StateError
-from physreflect_ros.sim.perception import STATE_SPEC, Obs, perceive
+from physreflect_ros.sim.perception import HISTORY_LEN, STATE_SPEC, Obs, perceive
 from physreflect_ros.sim.physics import N_CHUNKS, N_SUBSTEPS, PHYSICS_DT, RAMP_CHUNKS, Physics, build_scene_xml
 from physreflect_ros.sim.tasks import TASKS
 from physreflect_ros.sim.tasks.base import ExpertNoise, Task
 
 STATE_VERSION = 1.0
 _HEADER = 5  # version, episode seed, step, completed stages, gripper command
-HISTORY = 4  # observations kept for perceive (velocity needs two)
 
 
 @dataclass
@@ -215,7 +214,7 @@ class Env:
         failed = self.task.failed()
         done = success or failed or self.step_count >= self.max_steps
         obs = self._observe()
-        self._history = [*self._history, obs][-HISTORY:]
+        self._history = [*self._history, obs][-HISTORY_LEN:]
         warn = p.warnings()
         info: dict[str, Any] = {
             "events": step_events,

@@ -35,6 +35,7 @@ TASK_KEYWORDS = (
     ("container", "table_busy"),
 )
 MAX_STAGES = 6
+HISTORY_LEN = 4  # observations P keeps (velocity needs two); the env and perception_state both use it
 
 
 def _names() -> tuple[tuple[str, ...], dict[str, tuple[int, int]]]:

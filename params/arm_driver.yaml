@@ -1,0 +1,21 @@
+# Parameters of the arm_driver node (defaults as declared in physreflect_ros/nodes/arm_driver.py).
+arm_driver:
+  ros__parameters:
+    # task of the episodes (an EpisodeCommand may name another) (one of: table_busy, drawer_cycle, lid_open, shelf_insert, part_assembly)
+    task: "drawer_cycle"
+    # disturbance level: none, mild, strong (one of: none, mild, strong)
+    disturbances: "none"
+    # another arm MJCF (same naming contract as sim/assets/panda_arm.xml); '' = ours
+    mjcf_path: ""
+    # hold position when no valid command arrives for this long (s) [0.05, 60.0]
+    watchdog_timeout_s: 1.0
+    # rate of joint_states, wrist_wrench, object_poses (Hz) [0.0, 500.0]
+    sensor_rate_hz: 20.0
+    # rate of the overhead camera image (Hz, 0 = off) [0.0, 30.0]
+    camera_rate_hz: 0.0
+    # camera image width and height (px) [16, 1024]
+    camera_size: 128
+    # put the simulator state before each step into StepReport (replay)
+    record_sim_state: true
+    # configure and activate on start (no lifecycle manager needed)
+    autostart: true

@@ -1,0 +1,28 @@
+# Phase I training (Algorithm 1, stages a-c) for `physreflect train phase1 --config params/train.yaml`.
+# Keys are Phase1Config fields (physreflect_ros/core/training.py); the -CT ablation is the same file
+# with --ct (lambda_cyc = 0). Reproduction commands and wall times: models/README.md.
+phase1:
+  seed: 0
+  horizon: 8                  # H of the policy's segments and of E_feas
+  batch_size: 256
+  lr: 0.001
+  weight_decay: 0.0
+  grad_clip: 1.0
+  epochs_joint: 20            # (a) policy + F + G on D_mix
+  epochs_refine: 10           # (b) F + G on D_hq
+  epochs_align: 2             # (c) policy under lambda_feas * E[E_feas], F/G frozen
+  align_steps_per_epoch: 100
+  align_batch_size: 32
+  align_samples_per_component: 2
+  lambda_dyn: 1.0
+  lambda_inv: 1.0
+  lambda_cyc: 1.0             # 0 = -CT
+  lambda_feas: 0.01
+  hidden: [128, 128]          # F and G: 2x128 keeps K=64,H=8 scoring under 2 ms on one core
+  policy_hidden: [256, 256]
+  n_components: 5
+  text_dim: 64
+  tau_e_quantile: 0.95        # tau_E = 95% quantile of held-out executed expert segment energies
+  tau_delta_quantile: 0.95    # tau_delta = 95% quantile of held-out one-step discrepancy norms
+  tau_delta_scale: delta_std  # discrepancies divided per dim by the state-delta std (normalized units)
+  holdout_fraction: 0.1       # whole D_hq episodes held out for calibration and `train eval`

@@ -1,0 +1,341 @@
+"""arm_driver: the MuJoCo-backed 7-DoF arm, driven like a real arm, and the episode manager.
+
+Publishes (documented rates):
+  joint_states (sensor_msgs/JointState) and wrist_wrench (geometry_msgs/WrenchStamped) and
+  object_poses (geometry_msgs/PoseArray)  at `sensor_rate_hz` (default 20 Hz) and after every step
+  camera/overhead/image_raw (sensor_msgs/Image, rgb8) at `camera_rate_hz` (default 0 = off; rendering
+  costs 3-15 ms a frame on the CPU)
+  physreflect/observation (ArmObservation) after every executed control step and after a reset
+  physreflect/step_report (StepReport) after every executed ActionSegment
+  physreflect/episode_status (EpisodeStatus, latched) at start, stage changes, holds and the end
+Accepts physreflect/action_segment (ActionSegment) and physreflect/episode_command (EpisodeCommand).
+
+Safety like a real driver: a command with NaN/inf, the wrong size, actions outside the action
+bounds, or for an unknown episode/step is rejected with a logged reason and counted, never
+executed; limits are enforced by the controller (clamps reported in StepReport); when no valid
+command arrives for `watchdog_timeout_s` (default 1.0 s) while an episode waits for one, the
+driver holds position (in simulation the world is paused with the servos at the current pose) and
+says so in EpisodeStatus.driver_state.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import Pose, PoseArray, WrenchStamped
+from physreflect_msgs.msg import ActionSegment, ArmObservation, EpisodeCommand, EpisodeStatus, StepReport
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from sensor_msgs.msg import Image, JointState
+
+from physreflect_ros.graph.records import diagnostics_arrays
+from physreflect_ros.nodes.common import (
+    LATCHED_QOS,
+    RELIABLE_QOS,
+    SENSOR_QOS,
+    Param,
+    Topics,
+    declare_parameters,
+    run_node,
+    stamp_now,
+)
+
+# action bounds a command must respect (m, rad, gripper); the controller clamps tighter limits itself
+ACTION_LIMIT = np.array([0.2, 0.2, 0.2, 1.0, 1.0, 1.0], dtype=np.float64)
+JOINT_NAMES = [f"panda_joint{i}" for i in range(1, 8)]
+
+PARAMS = (
+    Param("task", "drawer_cycle", "task of the episodes (an EpisodeCommand may name another)",
+          choices=("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")),
+    Param("disturbances", "none", "disturbance level: none, mild, strong", choices=("none", "mild", "strong")),
+    Param("mjcf_path", "", "another arm MJCF (same naming contract as sim/assets/panda_arm.xml); '' = ours"),
+    Param("watchdog_timeout_s", 1.0, "hold position when no valid command arrives for this long (s)",
+          low=0.05, high=60.0),
+    Param("sensor_rate_hz", 20.0, "rate of joint_states, wrist_wrench, object_poses (Hz)", low=0.0, high=500.0),
+    Param("camera_rate_hz", 0.0, "rate of the overhead camera image (Hz, 0 = off)", low=0.0, high=30.0),
+    Param("camera_size", 128, "camera image width and height (px)", low=16, high=1024),
+    Param("record_sim_state", True, "put the simulator state before each step into StepReport (replay)"),
+    Param("autostart", True, "configure and activate on start (no lifecycle manager needed)"),
+)
+
+
+class ArmDriver(LifecycleNode):
+    """Lifecycle node owning the simulated arm (allocated in on_configure, freed in on_cleanup)."""
+
+    def __init__(self, node_name: str = "arm_driver") -> None:
+        super().__init__(node_name)
+        self.params = declare_parameters(self, PARAMS)
+        self.env: Any = None
+        self.episode_id: int | None = None
+        self.seed = 0
+        self.task = str(self.params["task"])
+        self.expected_step = 0
+        self.active = False
+        self.holding = ""
+        self.last_command = time.monotonic()
+        self.rejected: dict[str, int] = {}
+        self.executed = 0
+        self.stage_events: list[str] = []
+        self._camera_ok = True
+        self.success = False
+        if self.params["autostart"]:
+            self._autostart = self.create_timer(0.0, self._start_once)
+
+    def _start_once(self) -> None:
+        self.destroy_timer(self._autostart)
+        self.trigger_configure()
+        self.trigger_activate()
+
+    # lifecycle ------------------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Create publishers, subscriptions and timers (the MuJoCo model is built per episode)."""
+        import physreflect_ros.sim.env  # noqa: F401  (fail here, not at the first episode)
+
+        self.pub_obs = self.create_publisher(ArmObservation, Topics.OBSERVATION, RELIABLE_QOS)
+        self.pub_report = self.create_publisher(StepReport, Topics.STEP_REPORT, RELIABLE_QOS)
+        self.pub_status = self.create_publisher(EpisodeStatus, Topics.EPISODE_STATUS, LATCHED_QOS)
+        self.pub_joints = self.create_publisher(JointState, Topics.JOINT_STATES, SENSOR_QOS)
+        self.pub_wrench = self.create_publisher(WrenchStamped, Topics.WRENCH, SENSOR_QOS)
+        self.pub_poses = self.create_publisher(PoseArray, Topics.OBJECT_POSES, SENSOR_QOS)
+        self.pub_image = self.create_publisher(Image, Topics.IMAGE_OVERHEAD, SENSOR_QOS)
+        self.create_subscription(ActionSegment, Topics.ACTION, self._on_action, RELIABLE_QOS)
+        self.create_subscription(EpisodeCommand, Topics.EPISODE_COMMAND, self._on_command, RELIABLE_QOS)
+        self.create_timer(0.05, self._watchdog)
+        if self.params["sensor_rate_hz"] > 0:
+            self.create_timer(1.0 / self.params["sensor_rate_hz"], self._publish_sensors)
+        if self.params["camera_rate_hz"] > 0:
+            self.create_timer(1.0 / self.params["camera_rate_hz"], self._publish_image)
+        self._publish_status(EpisodeStatus.EVENT_END, reason="")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Free the simulator."""
+        self.env = None
+        self.active = False
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Free the simulator."""
+        self.env = None
+        return TransitionCallbackReturn.SUCCESS
+
+    # episodes -------------------------------------------------------------------------------------
+    def _on_command(self, msg: EpisodeCommand) -> None:
+        if msg.command == EpisodeCommand.COMMAND_STOP:
+            if self.active and msg.episode_id == self.episode_id:
+                self.active = False
+                self._publish_status(EpisodeStatus.EVENT_END, reason="aborted")
+            return
+        if msg.command != EpisodeCommand.COMMAND_START:
+            self._reject("episode_command", f"unknown command {msg.command}")
+            return
+        from physreflect_ros.sim.env import make_env
+
+        task = msg.task or self.task
+        disturbances = msg.disturbances or self.params["disturbances"]
+        try:
+            self.env = make_env(task, int(msg.seed), disturbances, self.params["mjcf_path"] or None)
+            self.env.reset()
+        except Exception as exc:  # a bad task/seed/disturbance spec must not kill the driver
+            self._reject("episode_command", f"cannot start episode {msg.episode_id}: {exc}")
+            return
+        self.task = task
+        self.episode_id = int(msg.episode_id)
+        self.seed = int(msg.seed)
+        self.max_steps = int(msg.max_steps) or int(self.env.max_steps)
+        self.expected_step = 0
+        self.active = True
+        self.holding = ""
+        self.stage_events = []
+        self.success = False
+        self.last_command = time.monotonic()
+        self._publish_status(EpisodeStatus.EVENT_START)
+        self._publish_observation(0)
+
+    # commands -------------------------------------------------------------------------------------
+    def _reject(self, kind: str, reason: str) -> None:
+        self.rejected[kind] = self.rejected.get(kind, 0) + 1
+        self.get_logger().warning(f"rejected {kind} (#{self.rejected[kind]}): {reason}")
+
+    def _validate(self, msg: ActionSegment) -> tuple[np.ndarray | None, str]:
+        if not self.active or self.env is None:
+            return None, f"no episode is running (command for episode {msg.episode_id})"
+        if msg.episode_id != self.episode_id:
+            return None, f"unknown episode id {msg.episode_id} (running {self.episode_id})"
+        if msg.step_id != self.expected_step:
+            return None, f"step id {msg.step_id} is not the expected {self.expected_step}"
+        if msg.action_dim != 7:
+            return None, f"action_dim must be 7, got {msg.action_dim}"
+        acts = np.asarray(msg.actions, dtype=np.float64)
+        if msg.horizon < 1 or acts.size != msg.horizon * 7:
+            return None, f"expected horizon*7 = {msg.horizon * 7} actions values, got {acts.size}"
+        if not 1 <= msg.execute_steps <= msg.horizon:
+            return None, f"execute_steps must be in 1..{msg.horizon}, got {msg.execute_steps}"
+        acts = acts.reshape(msg.horizon, 7)[: msg.execute_steps]
+        if not np.all(np.isfinite(acts)):
+            return None, "actions contain NaN or inf"
+        if np.any(np.abs(acts[:, :6]) > ACTION_LIMIT) or np.any((acts[:, 6] < -1e-6) | (acts[:, 6] > 1 + 1e-6)):
+            return None, f"actions out of range (|delta| <= {ACTION_LIMIT.tolist()}, gripper in [0, 1])"
+        return acts, ""
+
+    def _on_action(self, msg: ActionSegment) -> None:
+        acts, why = self._validate(msg)
+        if acts is None:
+            self._reject("action_segment", why)
+            return
+        self.last_command = time.monotonic()
+        if self.holding:
+            self.get_logger().info("commands resumed: leaving hold")
+            self.holding = ""
+        env = self.env
+        sim_state = env.get_sim_state() if self.params["record_sim_state"] else np.zeros(0)
+        stage_before = env.completed
+        applied, events, clamp_reasons, out = [], [], [], None
+        if msg.hold:
+            acts = np.zeros((1, 7))
+            acts[0, 6] = env.gripper_cmd
+        rows = acts.astype(np.float32)
+        for i, a in enumerate(rows):
+            out = env.step(a.astype(np.float64))
+            applied.append(np.asarray(out.info["action_applied"], dtype=np.float32))
+            clamp_reasons.extend(r for r in out.clamp_reasons if r not in clamp_reasons)
+            events.extend(out.info["events"])
+            limit_hit = env.step_count >= self.max_steps
+            last = out.done or limit_hit or i == len(rows) - 1
+            self._publish_observation(self.expected_step + 1 if last else -1)
+            if out.done or limit_hit:
+                break
+        if out is None:
+            return
+        self.executed += 1
+        names, values = diagnostics_arrays(out.info["diagnostics"])
+        rep = StepReport()
+        rep.header.stamp = stamp_now(self)
+        rep.header.frame_id = "base"
+        rep.episode_id, rep.step_id = self.episode_id, msg.step_id
+        rep.execute_steps, rep.action_dim = len(applied), 7
+        rep.commanded_actions = acts[: len(applied)].astype(np.float32).reshape(-1)
+        rep.applied_actions = np.stack(applied).reshape(-1)
+        rep.clamped, rep.clamp_reasons = bool(clamp_reasons), list(clamp_reasons)
+        rep.held = bool(msg.hold)
+        rep.stage_index, rep.stage_name = int(out.stage), out.stage_name
+        rep.stage_advanced = env.completed > stage_before
+        rep.stages_done = [bool(x) for x in out.info["stage_success"]]
+        done = bool(out.done) or env.step_count >= self.max_steps
+        rep.success, rep.done, rep.failed = bool(out.success), done, bool(out.info.get("failed", False))
+        rep.events = [_event_text(e) for e in events]
+        rep.diagnostic_names, rep.diagnostics = names, values
+        rep.sim_state_before = np.asarray(sim_state, dtype=np.float64)
+        self.pub_report.publish(rep)
+        self.expected_step += 1
+        self.success = rep.success
+        self.stage_events.extend(rep.events)
+        if rep.stage_advanced:
+            self._publish_status(EpisodeStatus.EVENT_STAGE)
+        if done:
+            self.active = False
+            reason = "success" if out.success else ("failed" if rep.failed else "timeout")
+            self._publish_status(EpisodeStatus.EVENT_END, reason=reason)
+
+    def _watchdog(self) -> None:
+        if not self.active or self.holding:
+            return
+        idle = time.monotonic() - self.last_command
+        if idle > self.params["watchdog_timeout_s"]:
+            limit = self.params["watchdog_timeout_s"]
+            self.holding = f"holding: no valid command for {idle:.2f} s (watchdog {limit} s)"
+            self.get_logger().warning(self.holding)
+            self._publish_status(EpisodeStatus.EVENT_STAGE)
+
+    # publishing -----------------------------------------------------------------------------------
+    def _publish_observation(self, decision_step: int) -> None:
+        env = self.env
+        o = env.history[-1]
+        m = ArmObservation()
+        m.header.stamp = stamp_now(self)
+        m.header.frame_id = "base"
+        m.episode_id, m.step_id, m.decision_step = self.episode_id or 0, int(o.step), int(decision_step)
+        m.task, m.instruction, m.sim_time = self.task, env.instruction, float(o.time)
+        m.qpos, m.qvel, m.tcp_pos = _f64(o.qpos), _f64(o.qvel), _f64(o.tcp_pos)
+        m.tcp_mat = _f64(o.tcp_mat)
+        m.gripper_opening, m.gripper_command = float(o.gripper_opening), float(o.gripper_command)
+        m.wrench, m.objects, m.goals, m.present = _f64(o.wrench), _f64(o.objects), _f64(o.goals), _f64(o.present)
+        m.articulation, m.articulation_present = float(o.articulation), bool(o.articulation_present)
+        m.stage, m.n_stages = int(o.stage), int(o.n_stages)
+        self.pub_obs.publish(m)
+
+    def _publish_status(self, event: int, reason: str = "") -> None:
+        s = EpisodeStatus()
+        s.header.stamp = stamp_now(self)
+        s.episode_id, s.event, s.seed, s.task = self.episode_id or 0, event, self.seed, self.task
+        s.step_id = self.expected_step
+        if self.env is not None:
+            s.instruction = self.env.instruction
+            s.stage_names = list(self.env.stages)
+            s.stages_done = [i < self.env.completed for i in range(len(self.env.stages))]
+            s.stage_index = int(self.env.completed)
+            s.success = self.success
+        s.done = not self.active
+        s.termination_reason = reason
+        s.driver_state = self.holding or ("running" if self.active else "idle")
+        s.disturbances_fired = [e for e in self.stage_events if not e.startswith("stage")]
+        self.pub_status.publish(s)
+
+    def _publish_sensors(self) -> None:
+        if self.env is None:
+            return
+        o = self.env.history[-1]
+        now = stamp_now(self)
+        js = JointState()
+        js.header.stamp = now
+        js.name = JOINT_NAMES
+        js.position, js.velocity = [float(x) for x in o.qpos], [float(x) for x in o.qvel]
+        self.pub_joints.publish(js)
+        w = WrenchStamped()
+        w.header.stamp, w.header.frame_id = now, "ft_sensor"
+        w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = (float(x) for x in o.wrench[:3])
+        w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = (float(x) for x in o.wrench[3:])
+        self.pub_wrench.publish(w)
+        pa = PoseArray()
+        pa.header.stamp, pa.header.frame_id = now, "base"
+        for k in range(len(o.present)):
+            p = Pose()
+            p.position.x, p.position.y, p.position.z = (float(x) for x in o.objects[k])
+            p.orientation.w = 1.0 if o.present[k] > 0 else 0.0
+            pa.poses.append(p)
+        self.pub_poses.publish(pa)
+
+    def _publish_image(self) -> None:
+        if self.env is None or not self._camera_ok:
+            return
+        size = int(self.params["camera_size"])
+        try:
+            rgb = self.env.render("overhead", size, size)
+        except Exception as exc:  # no GL on this machine: say so once, keep driving
+            self.get_logger().error(f"camera disabled: {exc}")
+            self._camera_ok = False
+            return
+        img = Image()
+        img.header.stamp, img.header.frame_id = stamp_now(self), "overhead_camera"
+        img.height, img.width, img.encoding, img.step = rgb.shape[0], rgb.shape[1], "rgb8", rgb.shape[1] * 3
+        img.data = rgb.tobytes()
+        self.pub_image.publish(img)
+
+
+def _f64(x: Any) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64).reshape(-1)
+
+
+def _event_text(e: dict[str, Any]) -> str:
+    detail = e.get("stage") or e.get("body") or ""
+    return f"{e.get('kind', 'event')}:{detail}@{e.get('step', -1)}"
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the arm driver node."""
+    return run_node(ArmDriver, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,44 @@
+"""Parameters shared by the nodes that run a piece of the decision step (sampler, scorer, reflector).
+
+They must agree on the variant, K, H and the rest, so they declare one list (defaults match
+params/*.yaml and core.controller.ExecutionConfig) and build the same Controller from it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from physreflect_ros.nodes.common import Param
+
+VARIANTS = ("base", "no_reflection", "no_feasibility", "no_cycle_training", "full")
+
+DECISION_PARAMS = (
+    Param("models_dir", "models", "folder holding full/ and ct/ checkpoints (relative to the working directory)"),
+    Param("variant", "full", "ablation variant of the loop", choices=VARIANTS),
+    Param("k", 16, "candidates per sampling attempt (K)", low=1, high=1024),
+    Param("horizon", 8, "actions per candidate segment (H)", low=1, high=64),
+    Param("execute_steps", 1, "actions executed per decision (receding horizon)", low=1, high=64),
+    Param("temperature", 1.0, "sampling temperature", low=0.01, high=10.0),
+    Param("max_resamples", 2, "resampling attempts when min E > tau_E", low=0, high=20),
+    Param("fallback", "relax", "what to execute when no attempt is feasible", choices=("relax", "hold")),
+    Param("tau_e_scale", 1.0, "multiply the checkpoint's tau_E", low=0.01, high=100.0),
+)
+
+
+def execution_config(params: dict[str, Any]) -> Any:
+    """core.controller.ExecutionConfig from the declared parameter values."""
+    from physreflect_ros.core.controller import ExecutionConfig
+
+    return ExecutionConfig(
+        variant=params["variant"], k=params["k"], horizon=params["horizon"], execute_steps=params["execute_steps"],
+        temperature=params["temperature"], max_resamples=params["max_resamples"], fallback=params["fallback"],
+        tau_e_scale=params["tau_e_scale"],
+    )
+
+
+def build_controller(params: dict[str, Any]) -> Any:
+    """The Controller every decision node uses (same factory as the in-process runner)."""
+    from physreflect_ros.graph.factory import load_controller
+
+    return load_controller(Path(params["models_dir"]), execution_config(params))

@@ -1,0 +1,139 @@
+"""The client side of a run: waits for the graph, starts episodes over DDS, collects their outcomes.
+
+Used by `physreflect run` (in the CLI process) and by the graph tests. It publishes EpisodeCommand
+and listens to EpisodeStatus and Transition; it never blocks inside a callback.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import rclpy
+from rclpy.node import Node
+
+from physreflect_msgs.msg import EpisodeCommand, EpisodeStatus, Transition
+from physreflect_ros.nodes.common import LATCHED_QOS, RELIABLE_QOS, Topics, stamp_now
+
+
+@dataclass
+class EpisodeOutcome:
+    """What the graph reported for one episode."""
+
+    episode_id: int
+    seed: int
+    task: str
+    success: bool = False
+    reason: str = ""
+    steps: int = 0
+    stage_names: list[str] = field(default_factory=list)
+    stages_done: list[bool] = field(default_factory=list)
+    resamples: int = 0
+    reflections: int = 0
+    wall_s: float = 0.0
+    disturbances: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {
+            "episode_id": self.episode_id, "seed": self.seed, "task": self.task, "success": self.success,
+            "reason": self.reason, "steps": self.steps,
+            "stages": dict(zip(self.stage_names, self.stages_done, strict=False)),
+            "resamples": self.resamples, "reflections": self.reflections, "wall_s": round(self.wall_s, 3),
+            "disturbances": self.disturbances,
+        }
+
+
+class GraphTimeout(RuntimeError):
+    """The graph did not do what was expected in time; the message says what was seen."""
+
+
+class EpisodeClient(Node):
+    """Starts episodes and waits for their end."""
+
+    def __init__(self, node_name: str = "episode_client") -> None:
+        super().__init__(node_name)
+        self.pub = self.create_publisher(EpisodeCommand, Topics.EPISODE_COMMAND, RELIABLE_QOS)
+        self.status: dict[int, EpisodeStatus] = {}
+        self.transitions: dict[int, int] = {}
+        self.resamples: dict[int, int] = {}
+        self.reflections: dict[int, int] = {}
+        self.last_status: EpisodeStatus | None = None
+        self.create_subscription(EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
+        self.create_subscription(Transition, Topics.TRANSITION, self._on_transition, RELIABLE_QOS)
+
+    def _on_status(self, msg: EpisodeStatus) -> None:
+        self.last_status = msg
+        self.status[msg.episode_id] = msg
+
+    def _on_transition(self, msg: Transition) -> None:
+        e = msg.episode_id
+        self.transitions[e] = self.transitions.get(e, 0) + 1
+        self.resamples[e] = self.resamples.get(e, 0) + max(0, msg.attempts - 1)
+        self.reflections[e] = self.reflections.get(e, 0) + int(msg.reflection_triggered)
+
+    def spin_until(self, predicate: Callable[[], bool], timeout_s: float, what: str,
+                   alive: Callable[[], bool] | None = None) -> None:
+        """Spin until predicate() or raise GraphTimeout naming `what` and what was seen."""
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            if time.monotonic() > deadline:
+                msg = f"timed out after {timeout_s:.0f} s waiting for {what}; last status: {self._seen()}"
+                raise GraphTimeout(msg)
+            if alive is not None and not alive():
+                msg = f"the graph stopped while waiting for {what}; last status: {self._seen()}"
+                raise GraphTimeout(msg)
+            rclpy.spin_once(self, timeout_sec=0.05)
+
+    def _seen(self) -> str:
+        s = self.last_status
+        if s is None:
+            return "no EpisodeStatus received"
+        return (f"episode {s.episode_id} event {s.event} step {s.step_id} stage {s.stage_index} "
+                f"driver '{s.driver_state}' reason '{s.termination_reason}'")
+
+    def graph_ready(self) -> bool:
+        """Every node of the loop is up: the driver and the recorder listen, the decision nodes publish."""
+        return (
+            self.count_subscribers(Topics.EPISODE_COMMAND) >= 1
+            and self.count_publishers(Topics.CANDIDATES) >= 1
+            and self.count_publishers(Topics.ACTION) >= 1
+            and self.count_publishers(Topics.TRANSITION) >= 1
+            and self.count_publishers(Topics.STATE) >= 1
+            and self.count_publishers(Topics.EPISODE_STATUS) >= 1
+        )
+
+    def recorder_ready(self) -> bool:
+        """The recorder subscribes to the loop's topics (it is one more subscriber on each)."""
+        return self.count_subscribers(Topics.EPISODE_COMMAND) >= 2 and self.count_subscribers(Topics.TRANSITION) >= 3
+
+    def run_episode(self, episode_id: int, seed: int, task: str = "", disturbances: str = "",
+                    max_steps: int = 0, timeout_s: float = 300.0,
+                    alive: Callable[[], bool] | None = None) -> EpisodeOutcome:
+        """Start one episode and wait for its EVENT_END."""
+        cmd = EpisodeCommand()
+        cmd.header.stamp = stamp_now(self)
+        cmd.command, cmd.episode_id, cmd.seed = EpisodeCommand.COMMAND_START, episode_id, seed
+        cmd.task, cmd.disturbances, cmd.max_steps = task, disturbances, max_steps
+        t0 = time.monotonic()
+        self.pub.publish(cmd)
+
+        def ended() -> bool:
+            s = self.status.get(episode_id)
+            return s is not None and s.event == EpisodeStatus.EVENT_END and s.done
+        self.spin_until(ended, timeout_s, f"the end of episode {episode_id} (seed {seed})", alive)
+        # the last Transition may trail the END status by a hop: give it a moment
+        steps = self.status[episode_id].step_id
+        try:
+            self.spin_until(lambda: self.transitions.get(episode_id, 0) >= steps, 5.0,
+                            f"{steps} transitions of episode {episode_id}", alive)
+        except GraphTimeout as exc:
+            self.get_logger().warning(str(exc))
+        s = self.status[episode_id]
+        return EpisodeOutcome(
+            episode_id, seed, s.task, bool(s.success), s.termination_reason, int(s.step_id),
+            list(s.stage_names), [bool(x) for x in s.stages_done], self.resamples.get(episode_id, 0),
+            self.reflections.get(episode_id, 0), time.monotonic() - t0, list(s.disturbances_fired),
+        )

@@ -1,0 +1,150 @@
+"""reflector: delta_t = s_{t+1} - s_hat_{t+1}, guidance when ||delta|| > tau_delta, and the Transition.
+
+Joins, per decision step t, the ActionSegment (a_best, F's prediction s_hat_{t+1}, energy), the
+StepReport (what the arm actually did, outcome, diagnostics, simulator state) and the abstract
+states s_t and s_{t+1}. It publishes a Guidance when the variant reflects and the discrepancy
+exceeds tau_delta (Algorithm 2, lines 12-16), then the step's Transition, which also tells
+policy_sampler the token now in force: one record per executed step, the one the bags hold.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+from physreflect_msgs.msg import AbstractState, ActionSegment, EpisodeStatus, Guidance, StepReport, Transition
+from rclpy.node import Node
+
+from physreflect_ros.core.guidance import lookup, token_id
+from physreflect_ros.graph.records import transition_record
+from physreflect_ros.msgconv import to_rclpy
+from physreflect_ros.nodes.common import LATCHED_QOS, RELIABLE_QOS, Topics, declare_parameters, run_node, stamp_now
+from physreflect_ros.nodes.decision_params import DECISION_PARAMS, build_controller
+
+PARAMS = DECISION_PARAMS
+MAX_BUFFERED = 200  # per message kind: steps of a stalled graph cannot grow memory without bound
+
+
+class ReflectorNode(Node):
+    """Discrepancy detection, guidance and the per-step Transition."""
+
+    def __init__(self, node_name: str = "reflector") -> None:
+        super().__init__(node_name)
+        self.params = declare_parameters(self, PARAMS)
+        self.controller = build_controller(self.params)
+        self.spec = self.controller.spec
+        self.episode_id: int | None = None
+        self.task = ""
+        self.segments: dict[tuple[int, int], ActionSegment] = {}
+        self.reports: dict[tuple[int, int], StepReport] = {}
+        self.states: dict[tuple[int, int], np.ndarray] = {}
+        self.done_steps: set[tuple[int, int]] = set()
+        self.rejected = 0
+        self.pub_guidance = self.create_publisher(Guidance, Topics.GUIDANCE, RELIABLE_QOS)
+        self.pub_transition = self.create_publisher(Transition, Topics.TRANSITION, RELIABLE_QOS)
+        self.create_subscription(ActionSegment, Topics.ACTION, self._on_segment, RELIABLE_QOS)
+        self.create_subscription(StepReport, Topics.STEP_REPORT, self._on_report, RELIABLE_QOS)
+        self.create_subscription(AbstractState, Topics.STATE, self._on_state, RELIABLE_QOS)
+        self.create_subscription(EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
+
+    def _reject(self, what: str, why: str) -> None:
+        self.rejected += 1
+        self.get_logger().warning(f"rejected {what} (#{self.rejected}): {why}")
+
+    def _on_status(self, msg: EpisodeStatus) -> None:
+        if msg.event == EpisodeStatus.EVENT_START and msg.episode_id != self.episode_id:
+            self.episode_id, self.task = msg.episode_id, msg.task
+            keep = msg.episode_id
+            self.segments = {k: v for k, v in self.segments.items() if k[0] == keep}
+            self.reports = {k: v for k, v in self.reports.items() if k[0] == keep}
+            self.states = {k: v for k, v in self.states.items() if k[0] == keep}
+
+    @staticmethod
+    def _bounded(store: dict[Any, Any]) -> None:
+        while len(store) > MAX_BUFFERED:
+            store.pop(next(iter(store)))
+
+    def _on_segment(self, msg: ActionSegment) -> None:
+        self.segments[(msg.episode_id, msg.step_id)] = msg
+        self._bounded(self.segments)
+        self._try(msg.episode_id, msg.step_id)
+
+    def _on_report(self, msg: StepReport) -> None:
+        self.reports[(msg.episode_id, msg.step_id)] = msg
+        self._bounded(self.reports)
+        self._try(msg.episode_id, msg.step_id)
+
+    def _on_state(self, msg: AbstractState) -> None:
+        s = np.asarray(msg.state, dtype=np.float32)
+        if s.size != self.spec.dim or not np.all(np.isfinite(s)):
+            self._reject("state", f"expected {self.spec.dim} finite values, got {s.size}")
+            return
+        self.states[(msg.episode_id, msg.step_id)] = s
+        self._bounded(self.states)
+        self._try(msg.episode_id, msg.step_id)
+        self._try(msg.episode_id, msg.step_id - 1)
+
+    def _try(self, episode: int, step: int) -> None:
+        key = (episode, step)
+        if step < 0 or key in self.done_steps or episode != self.episode_id:
+            return
+        seg, rep = self.segments.get(key), self.reports.get(key)
+        s_t, s_next = self.states.get(key), self.states.get((episode, step + 1))
+        if seg is None or rep is None or s_t is None or s_next is None:
+            return
+        self.done_steps.add(key)
+        self._emit(seg, rep, s_t, s_next)
+        for store in (self.segments, self.reports):
+            store.pop(key, None)
+        self.states.pop(key, None)
+
+    def _emit(self, seg: ActionSegment, rep: StepReport, s_t: np.ndarray, s_next: np.ndarray) -> None:
+        ctrl = self.controller
+        pred = np.asarray(seg.predicted_next_state, dtype=np.float32)
+        s_hat = pred if pred.size == self.spec.dim else None
+        actions = np.asarray(seg.actions, dtype=np.float32).reshape(-1, 7)
+        d, reflection = ctrl.reflect(s_t, actions, s_next, s_hat, seg.instruction)
+        now = time.time_ns()
+        if reflection is not None and d is not None:
+            g = Guidance()
+            g.header.stamp = stamp_now(self)
+            g.episode_id, g.step_id = seg.episode_id, seg.step_id
+            entry = lookup(reflection.token)
+            g.token, g.token_id, g.text, g.source = entry.token, token_id(entry.token), entry.text, reflection.source
+            g.delta, g.delta_norm = d.delta.astype(np.float32), float(d.norm)
+            g.tau_delta = float(ctrl.tau_delta.global_) if ctrl.tau_delta else math.nan
+            g.confidence = float(reflection.confidence)
+            g.temperature_scale = float(entry.temperature_scale)
+            g.k_override = max(1, round(ctrl.config.k * entry.k_scale))
+            g.horizon_override = max(1, round(ctrl.config.horizon * entry.horizon_scale))
+            g.active_steps = int(entry.active_steps)
+            self.pub_guidance.publish(g)
+        names = list(rep.diagnostic_names)
+        values = np.asarray(rep.diagnostics, dtype=np.float32)
+        rec = transition_record(
+            stamp_ns=now, episode_id=seg.episode_id, step_id=seg.step_id, task=self.task,
+            variant=self.params["variant"], source="policy", s_t=s_t,
+            actions=np.asarray(rep.applied_actions, dtype=np.float32),
+            commanded_actions=np.asarray(rep.commanded_actions, dtype=np.float32), s_next=s_next, s_hat_next=s_hat,
+            delta_norm=d.norm if d else math.nan,
+            tau_delta=ctrl.tau_delta.global_ if ctrl.tau_delta else math.nan,
+            exceeded=d.exceeded if d else None, energy=float(seg.energy), tau_e=float(seg.tau_e),
+            attempts=int(seg.attempts), reflection_triggered=reflection is not None,
+            new_guidance_token=reflection.token if reflection is not None else "",
+            instruction=seg.instruction, guidance_token=seg.guidance_token, stage_index=rep.stage_index,
+            stage_name=rep.stage_name, stage_advanced=rep.stage_advanced, success=rep.success, done=rep.done,
+            clamped=rep.clamped, diagnostics=dict(zip(names, values.tolist(), strict=True)),
+            sim_state=np.asarray(rep.sim_state_before, dtype=np.float64), layout_digest=self.spec.digest,
+        )
+        self.pub_transition.publish(to_rclpy(rec, Transition))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the reflector node."""
+    return run_node(ReflectorNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
