@@ -44,7 +44,7 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the episodes; exit 0 when the graph ran them all (whatever their success)."""
     from physreflect_ros.graph.episode import episode_seed
-    from physreflect_ros.graph.launcher import LaunchError, Launcher
+    from physreflect_ros.graph.launcher import Launcher, LaunchError
     from physreflect_ros.graph.specs import graph_specs
 
     if args.episodes < 1:
@@ -115,8 +115,8 @@ def _drive(args: argparse.Namespace, launcher: Any, say: Any, episode_seed: Any)
         for e in range(args.episodes):
             seed = episode_seed(args.seed, args.task, e)
             say(f"[run] episode {e + 1}/{args.episodes} (task {args.task}, variant {args.variant}, seed {seed})")
-            o = client.run_episode(e + 1, seed, args.task, args.disturb or "", args.max_steps,
-                                   args.episode_timeout, alive)
+            o = client.run_episode(e + 1, seed, task=args.task, disturbances=args.disturb or "",
+                                   max_steps=args.max_steps, timeout_s=args.episode_timeout, alive=alive)
             outcomes.append(o)
         # let the recorder write the last messages before the graph stops
         end = time.monotonic() + 0.5

@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import rclpy
+from physreflect_msgs.msg import EpisodeCommand, EpisodeStatus, Transition
 from rclpy.node import Node
 
-from physreflect_msgs.msg import EpisodeCommand, EpisodeStatus, Transition
 from physreflect_ros.nodes.common import LATCHED_QOS, RELIABLE_QOS, Topics, stamp_now
 
 
@@ -109,7 +109,7 @@ class EpisodeClient(Node):
         """The recorder subscribes to the loop's topics (it is one more subscriber on each)."""
         return self.count_subscribers(Topics.EPISODE_COMMAND) >= 2 and self.count_subscribers(Topics.TRANSITION) >= 3
 
-    def run_episode(self, episode_id: int, seed: int, task: str = "", disturbances: str = "",
+    def run_episode(self, episode_id: int, seed: int, *, task: str = "", disturbances: str = "",
                     max_steps: int = 0, timeout_s: float = 300.0,
                     alive: Callable[[], bool] | None = None) -> EpisodeOutcome:
         """Start one episode and wait for its EVENT_END."""
