@@ -102,7 +102,8 @@ def _drive(args: argparse.Namespace, launcher: Any, say: Any, episode_seed: Any)
 
     from physreflect_ros.nodes.episode_client import EpisodeClient
 
-    rclpy.init(args=None)
+    # the client joins the graph's domain, whatever this process's environment says
+    rclpy.init(args=None, domain_id=launcher.domain_id)
     client = EpisodeClient(f"run_client_{launcher.domain_id}")
     alive = launcher.poll
     try:

@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 
 def register(subparsers: Any) -> None:
     """Add the `train` parser and its nested subcommands."""
@@ -25,19 +27,60 @@ def register(subparsers: Any) -> None:
     ph = sub.add_parser(
         "phase1",
         help="run joint pretraining, evaluator refinement and policy alignment",
-        description="Phase I of Algorithm 1 on .npz transition datasets; resumable in --out.",
+        description=(
+            "Phase I of Algorithm 1 on bags (folders, .mcap files, folders of bags) and/or .npz datasets; "
+            "resumable in --out. With D_hq from bags, the held-out D_hq episodes and infeasible segments "
+            "built from their saved sim states are written to OUT/eval_set.npz and evaluated."
+        ),
     )
-    ph.add_argument("--mix", required=True, type=Path, help="D_mix dataset (.npz, TransitionDataset.save_npz format)")
-    ph.add_argument("--hq", type=Path, default=None, help="D_hq dataset (.npz); defaults to D_mix")
+    ph.add_argument("--mix", required=True, nargs="+", type=Path, help="D_mix: bags and/or .npz files")
+    ph.add_argument("--hq", nargs="+", type=Path, default=None, help="D_hq: bags and/or .npz (default: D_mix)")
     ph.add_argument("--config", type=Path, default=None, help="YAML with Phase1Config keys (optionally under 'phase1')")
     ph.add_argument(
         "--out", required=True, type=Path, help="output directory (checkpoint.pt, metrics.json, loss_curves.png)"
     )
     ph.add_argument("--state-spec", type=Path, default=None, help="StateSpec JSON if the dataset does not carry one")
     ph.add_argument("--ct", action="store_true", help="train the -CT ablation (lambda_cyc = 0)")
+    ph.add_argument("--seed", type=int, default=None, help="override the config's seed")
     ph.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    ph.add_argument("--no-eval-set", action="store_true", help="do not build OUT/eval_set.npz")
     ph.add_argument("--no-progress", action="store_true", help="disable progress bars")
     ph.set_defaults(func=_phase1)
+
+    ev = sub.add_parser(
+        "eval",
+        help="evaluate a checkpoint on held-out D_hq: forward/inverse/cycle errors and E_feas AUROC",
+        description=(
+            "Forward MSE, inverse MSE, cycle error (normalized units) on the held-out D_hq transitions of "
+            "MODEL/eval_set.npz, and how E_feas separates executed expert segments (positives) from "
+            "segments the simulator labelled infeasible (AUROC; false-accept / false-reject rate, precision "
+            "and balanced accuracy at the checkpoint's tau_E)."
+        ),
+    )
+    ev.add_argument("--model", required=True, type=Path, help="model dir (checkpoint.pt, eval_set.npz) or a .pt")
+    ev.add_argument("--eval-set", type=Path, default=None, help="eval set .npz (default MODEL/eval_set.npz)")
+    ev.add_argument("--json", action="store_true", help="print one flat JSON object")
+    ev.set_defaults(func=_eval)
+
+    ro = sub.add_parser(
+        "rollout",
+        help="success rate of a variant on fresh seeds (in-process runner)",
+        description=(
+            "Episodes through graph.episode.run_episode with graph.factory.load_controller. Episode e of task T "
+            "uses sim seed collect.episode_seed(SEED, T, e, 'eval'), disjoint from the collect seeds."
+        ),
+    )
+    ro.add_argument("--model-dir", type=Path, default=Path("models"), help="models dir holding full/ and ct/")
+    ro.add_argument("--variant", default="base", help="base, no_reflection, no_feasibility, no_cycle_training, full")
+    ro.add_argument("--task", default="all", help="task name or 'all'")
+    ro.add_argument("--episodes", type=int, default=20, help="episodes per task (default 20)")
+    ro.add_argument("--seed", type=int, default=1000, help="base seed (default 1000)")
+    ro.add_argument("--k", type=int, default=None, help="candidates per attempt (default ExecutionConfig)")
+    ro.add_argument("--temperature", type=float, default=None, help="sampling temperature (default ExecutionConfig)")
+    ro.add_argument("--disturbances", default="none", help="none (default), mild, strong")
+    ro.add_argument("--json", action="store_true", help="print one JSON object")
+    ro.add_argument("--no-progress", action="store_true", help="disable the progress bar")
+    ro.set_defaults(func=_rollout)
 
     toy = sub.add_parser(
         "toy-data",
@@ -60,32 +103,61 @@ def register(subparsers: Any) -> None:
 
 
 def _phase1(args: argparse.Namespace) -> int:
+    import time
+
     import torch
 
+    from physreflect_ros.bag.dataset import LoadReport, load_dataset
     from physreflect_ros.core.errors import CoreError
     from physreflect_ros.core.state_spec import StateSpec, StateSpecError
-    from physreflect_ros.core.training import Phase1Config, TransitionDataset, train_phase1
+    from physreflect_ros.core.training import Phase1Config, train_phase1
 
     torch.set_num_threads(max(1, args.threads))
+    t0 = time.perf_counter()
     try:
         cfg = Phase1Config.from_yaml(args.config) if args.config else Phase1Config()
+        over: dict[str, Any] = {}
         if args.ct:
-            cfg = Phase1Config.from_dict({**cfg.to_dict(), "lambda_cyc": 0.0})
-        mix, spec = TransitionDataset.load_npz(args.mix)
+            over["lambda_cyc"] = 0.0
+        if args.seed is not None:
+            over["seed"] = args.seed
+        if over:
+            cfg = Phase1Config.from_dict({**cfg.to_dict(), **over})
+        spec = None
+        if args.state_spec is not None:
+            spec = StateSpec.from_dict(json.loads(args.state_spec.read_text()))
+        elif any(not str(p).endswith(".npz") for p in [*args.mix, *(args.hq or [])]):
+            from physreflect_ros.sim.perception import STATE_SPEC
+
+            spec = STATE_SPEC
+        rep_mix, rep_hq = LoadReport(), LoadReport()
+        mix, spec = load_dataset(args.mix, spec, report=rep_mix)
+        for line in rep_mix.lines():
+            print(f"D_mix {line}")
         hq = None
         if args.hq is not None:
-            hq, hq_spec = TransitionDataset.load_npz(args.hq)
-            if spec is not None and hq_spec is not None:
-                spec.check_same(hq_spec, "D_hq")
-        if args.state_spec is not None:
-            given = StateSpec.from_dict(json.loads(args.state_spec.read_text()))
-            if spec is not None:
-                given.check_same(spec, "dataset")
-            spec = given
+            # D_hq: only episodes that ended in success
+            hq, spec = load_dataset(args.hq, spec, successful_only=True, report=rep_hq)
+            for line in rep_hq.lines():
+                print(f"D_hq  {line}")
         if spec is None:
             print("error: the dataset carries no StateSpec; pass --state-spec", file=sys.stderr)
             return 2
+        print(f"D_mix: {len(mix)} transitions, {len(np.unique(mix.episode_ids))} episodes; "
+              f"D_hq: {len(hq) if hq is not None else 'D_mix'}")
         res = train_phase1(cfg, mix, hq, spec, args.out, progress=not args.no_progress, log=print)
+        train_s = time.perf_counter() - t0
+        hq_bags = [p for p in (args.hq or []) if not str(p).endswith(".npz")]
+        if hq_bags and len(hq_bags) == len(args.hq) and not args.no_eval_set:
+            from physreflect_ros.core import evaluation as evalset
+            from physreflect_ros.sim.infeasible import build_eval_set
+
+            es = build_eval_set(hq_bags, spec, cfg, progress=not args.no_progress)
+            es.save(args.out / "eval_set.npz")
+            print(f"eval set: {es.summary()}")
+            ev = evalset.evaluate_checkpoint(args.out / "checkpoint.pt", es)
+            evalset.add_to_metrics(args.out / "metrics.json", ev, train_s, time.perf_counter() - t0)
+            print("eval: " + ", ".join(f"{k}={v:.4g}" for k, v in ev.items() if isinstance(v, float)))
     except (CoreError, StateSpecError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -93,8 +165,91 @@ def _phase1(args: argparse.Namespace) -> int:
     print(
         f"checkpoint: {res.checkpoint_path}  variant={final['variant']}  tau_E={res.tau_e:.4g}  "
         f"forward_mse={final['forward_mse']:.4g}  inverse_mse={final['inverse_mse']:.4g}  "
-        f"cycle_error={final['cycle_error']:.4g}"
+        f"cycle_error={final['cycle_error']:.4g}  wall={time.perf_counter() - t0:.0f}s"
     )
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from physreflect_ros.core import evaluation as evalset
+    from physreflect_ros.core.errors import CoreError
+
+    model = args.model
+    ckpt = model if model.is_file() else model / "checkpoint.pt"
+    es_path = args.eval_set or (ckpt.parent / "eval_set.npz")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+        es = evalset.EvalSet.load(es_path)
+        ev = evalset.evaluate_checkpoint(ckpt, es)
+    except (CoreError, OSError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(ev))
+        return 0
+    print(f"{ckpt} ({ev['variant']}) on {es_path}:")
+    print(f"  held-out D_hq transitions {ev['n_transitions']}: forward_mse {ev['forward_mse']:.4g}  "
+          f"inverse_mse {ev['inverse_mse']:.4g}  cycle_error {ev['cycle_error']:.4g}  (normalized units)")
+    print(f"  E_feas: {ev['n_feasible']} executed expert segments vs {ev['n_infeasible']} simulator-labelled "
+          f"infeasible segments: AUROC {ev['auroc']:.4f}")
+    print(f"  at tau_E={ev['tau_e']:.4g}: false-accept {ev['false_accept_rate']:.3f}  false-reject "
+          f"{ev['false_reject_rate']:.3f}  precision {ev['precision_at_tau_e']:.3f}  balanced accuracy "
+          f"{ev['balanced_accuracy_at_tau_e']:.3f}")
+    per = {k[len("auroc_reason_"):]: v for k, v in ev.items() if k.startswith("auroc_reason_")}
+    print("  AUROC by outcome reason: " + ", ".join(f"{k} {v:.3f}" for k, v in per.items()))
+    return 0
+
+
+def _rollout(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from physreflect_ros.cli.collect import TASK_IDS, episode_seed
+    from physreflect_ros.core.controller import ExecutionConfig
+    from physreflect_ros.core.errors import CoreError
+    from physreflect_ros.graph.episode import run_episode
+    from physreflect_ros.graph.factory import load_controller
+
+    tasks = list(TASK_IDS) if args.task == "all" else [args.task]
+    if any(t not in TASK_IDS for t in tasks):
+        print(f"error: unknown task {args.task!r}", file=sys.stderr)
+        return 2
+    kw: dict[str, Any] = {"variant": args.variant}
+    if args.k is not None:
+        kw["k"] = args.k
+    if args.temperature is not None:
+        kw["temperature"] = args.temperature
+    try:
+        cfg = ExecutionConfig(**kw)
+        ctrl = load_controller(args.model_dir, cfg)
+    except CoreError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    out: dict[str, Any] = {"variant": args.variant, "seed": args.seed, "episodes": args.episodes,
+                           "temperature": cfg.temperature, "k": cfg.k, "tasks": {}}
+    bar = tqdm(total=len(tasks) * args.episodes, desc=f"rollout {args.variant}", disable=args.no_progress,
+               dynamic_ncols=True)
+    for task in tasks:
+        ok, steps = 0, 0
+        for e in range(args.episodes):
+            res = run_episode(task, episode_seed(args.seed, task, e, "eval"), source="policy", controller=ctrl,
+                              disturbances=args.disturbances, episode_id=e, record_sim_state=False)
+            ok += int(res.success)
+            steps += res.steps
+            bar.update(1)
+        out["tasks"][task] = {"success": ok, "episodes": args.episodes, "success_rate": ok / args.episodes,
+                              "mean_steps": steps / args.episodes}
+    bar.close()
+    total = sum(v["success"] for v in out["tasks"].values())
+    out["success_rate"] = total / (len(tasks) * args.episodes)
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    for task, v in out["tasks"].items():
+        print(f"{task:14s} {v['success']:3d}/{v['episodes']} ({100 * v['success_rate']:.0f}%)  "
+              f"mean steps {v['mean_steps']:.0f}")
+    print(f"{'all':14s} {100 * out['success_rate']:.0f}%  (variant {args.variant}, T={cfg.temperature}, K={cfg.k})")
     return 0
 
 

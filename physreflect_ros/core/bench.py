@@ -21,8 +21,9 @@ def run_benchmark(
     bf16_hidden: bool = False,
     fast: bool = True,
     seed: int = 0,
+    model: str | None = None,
 ) -> dict[str, Any]:
-    """Median / p99 latency (ms) of FeasibilityScorer.score on random weights and inputs."""
+    """Median / p99 latency (ms) of FeasibilityScorer.score on random weights (or a checkpoint's) and inputs."""
     import numpy as np
     import torch
 
@@ -42,10 +43,25 @@ def run_benchmark(
         rng.uniform(0.1, 1, state_dim),
     )
     cfg = ModelConfig(state_dim, 7, (hidden, hidden))
-    scorer = FeasibilityScorer(
-        ForwardModel(cfg, stats).eval(), InverseModel(cfg, stats).eval(), fast=fast, bf16_hidden=bf16_hidden
-    )
-    state = rng.normal(size=state_dim).astype(np.float32)
+    if model is not None:
+        from pathlib import Path
+
+        from physreflect_ros.core.checkpoint import load_checkpoint
+
+        path = Path(model)
+        bundle = load_checkpoint(path / "checkpoint.pt" if path.is_dir() else path)
+        cfg = bundle.model_config
+        stats = bundle.norm_stats
+        state_dim = cfg.state_dim
+        hidden = int(cfg.hidden[0])
+        scorer = FeasibilityScorer(
+            bundle.build_forward(), bundle.build_inverse(), bundle.energy_weights, fast=fast, bf16_hidden=bf16_hidden
+        )
+    else:
+        scorer = FeasibilityScorer(
+            ForwardModel(cfg, stats).eval(), InverseModel(cfg, stats).eval(), fast=fast, bf16_hidden=bf16_hidden
+        )
+    state = (stats.state_mean + stats.state_std * rng.normal(size=state_dim)).astype(np.float32)
     cands = rng.normal(size=(k, horizon, 7)).astype(np.float32)
     for _ in range(min(50, calls)):
         scorer.score(state, cands)
@@ -60,6 +76,8 @@ def run_benchmark(
         "horizon": horizon,
         "state_dim": state_dim,
         "hidden": hidden,
+        "layers": len(cfg.hidden),
+        "model": model,
         "calls": calls,
         "threads": threads,
         "fast": scorer.fast,
@@ -81,6 +99,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--bf16-hidden", action="store_true", help="bfloat16 hidden GEMMs")
     p.add_argument("--reference", action="store_true", help="time the unfused reference path")
+    p.add_argument("--model", default=None, help="benchmark a checkpoint's F/G (model dir or .pt) instead")
     p.add_argument("--json", action="store_true", help="print one JSON line")
 
 
@@ -95,6 +114,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         threads=args.threads,
         bf16_hidden=args.bf16_hidden,
         fast=not args.reference,
+        model=args.model,
     )
     if args.json:
         print(json.dumps(res))

@@ -222,6 +222,9 @@ class Phase1Config:
     text_dim: int = 64
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
+    # per-dim divisor of the discrepancy before tau_delta's norms: "delta_std" (the training data's
+    # one-step state-delta std, so every dim is in normalized units) or "none" (raw state units)
+    tau_delta_scale: str = "delta_std"
     holdout_fraction: float = 0.1
     energy_weights: tuple[float, ...] | None = None
     action_low: tuple[float, ...] = (-1.0, -1.0, -1.0, -1.0, -1.0, -1.0, 0.0)
@@ -263,6 +266,9 @@ class Phase1Config:
             if not 0 < v <= 1:
                 msg = f"Phase1Config.{name} must be in (0, 1], got {v}"
                 raise ConfigError(msg)
+        if self.tau_delta_scale not in ("delta_std", "none"):
+            msg = f"Phase1Config.tau_delta_scale must be 'delta_std' or 'none', got {self.tau_delta_scale!r}"
+            raise ConfigError(msg)
         if not 0 <= self.holdout_fraction < 1:
             msg = f"Phase1Config.holdout_fraction must be in [0, 1), got {self.holdout_fraction}"
             raise ConfigError(msg)
@@ -552,7 +558,8 @@ def train_phase1(
     held_e = _energies_in_chunks(scorer, held_s0, held_segs)
     tau_e = calibrate_tau_e(held_e, config.tau_e_quantile)
     disc = one_step_discrepancies(fwd, hq_held.states, hq_held.actions, hq_held.next_states)
-    tau_delta = calibrate_tau_delta(disc, spec, config.tau_delta_quantile)
+    scale = stats.delta_std if config.tau_delta_scale == "delta_std" else None
+    tau_delta = calibrate_tau_delta(disc, spec, config.tau_delta_quantile, scale)
     final: dict[str, Any] = dict(evaluate_backbone(fwd, inv, hq_held))
     final.update(
         {

@@ -118,6 +118,10 @@ def run_episode(
             seg = decision.selection.segment
             n = min(controller.config.execute_steps, seg.shape[0])  # type: ignore[union-attr]
             commanded = np.asarray(seg[:n], dtype=np.float32)
+            if decision.selection.fallback is not None and decision.selection.fallback.value == "hold":
+                # hold like arm_driver does: one zero-motion action keeping the gripper as it is
+                commanded = np.zeros((1, 7), dtype=np.float32)
+                commanded[0, 6] = env.gripper_cmd
             # guidance changes only between steps, so every attempt of a step shares one instruction
             instruction, token = decision.requests[-1].instruction, decision.requests[-1].guidance_token
         else:

@@ -138,6 +138,21 @@ class Launcher:
             log.flush()  # type: ignore[attr-defined]
         log.close()  # type: ignore[attr-defined]
 
+    def peak_rss_mb(self) -> dict[str, float | None]:
+        """Peak resident memory (VmHWM) of each live node process, MiB (None when it is gone)."""
+        out: dict[str, float | None] = {}
+        for n in self.nodes:
+            out[n.spec.name] = None
+            if n.proc is None or not n.alive:
+                continue
+            try:
+                for line in Path(f"/proc/{n.proc.pid}/status").read_text().splitlines():
+                    if line.startswith("VmHWM:"):
+                        out[n.spec.name] = int(line.split()[1]) / 1024.0
+            except OSError:
+                pass
+        return out
+
     def status(self) -> list[dict[str, object]]:
         """One row per node: name, pid, alive, exit code, restarts, uptime."""
         now = time.monotonic()

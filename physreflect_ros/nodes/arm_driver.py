@@ -31,10 +31,12 @@ from sensor_msgs.msg import Image, JointState
 
 from physreflect_ros.graph.records import diagnostics_arrays
 from physreflect_ros.nodes.common import (
+    COMMAND_QOS,
     LATCHED_QOS,
     RELIABLE_QOS,
     SENSOR_QOS,
     Param,
+    RejectLog,
     Topics,
     declare_parameters,
     run_node,
@@ -74,7 +76,7 @@ class ArmDriver(LifecycleNode):
         self.active = False
         self.holding = ""
         self.last_command = time.monotonic()
-        self.rejected: dict[str, int] = {}
+        self.rejects = RejectLog(self)
         self.executed = 0
         self.stage_events: list[str] = []
         self._camera_ok = True
@@ -99,8 +101,8 @@ class ArmDriver(LifecycleNode):
         self.pub_wrench = self.create_publisher(WrenchStamped, Topics.WRENCH, SENSOR_QOS)
         self.pub_poses = self.create_publisher(PoseArray, Topics.OBJECT_POSES, SENSOR_QOS)
         self.pub_image = self.create_publisher(Image, Topics.IMAGE_OVERHEAD, SENSOR_QOS)
-        self.create_subscription(ActionSegment, Topics.ACTION, self._on_action, RELIABLE_QOS)
-        self.create_subscription(EpisodeCommand, Topics.EPISODE_COMMAND, self._on_command, RELIABLE_QOS)
+        self.create_subscription(ActionSegment, Topics.ACTION, self._on_action, COMMAND_QOS)
+        self.create_subscription(EpisodeCommand, Topics.EPISODE_COMMAND, self._on_command, COMMAND_QOS)
         self.create_timer(0.05, self._watchdog)
         if self.params["sensor_rate_hz"] > 0:
             self.create_timer(1.0 / self.params["sensor_rate_hz"], self._publish_sensors)
@@ -155,16 +157,11 @@ class ArmDriver(LifecycleNode):
 
     # commands -------------------------------------------------------------------------------------
     def _reject(self, kind: str, reason: str) -> None:
-        self.rejected[kind] = self.rejected.get(kind, 0) + 1
-        self.get_logger().warning(f"rejected {kind} (#{self.rejected[kind]}): {reason}")
+        self.rejects(kind, reason)
 
     def _validate(self, msg: ActionSegment) -> tuple[np.ndarray | None, str]:
-        if not self.active or self.env is None:
-            return None, f"no episode is running (command for episode {msg.episode_id})"
-        if msg.episode_id != self.episode_id:
-            return None, f"unknown episode id {msg.episode_id} (running {self.episode_id})"
-        if msg.step_id != self.expected_step:
-            return None, f"step id {msg.step_id} is not the expected {self.expected_step}"
+        # the message itself first (so a malformed command is named for what is wrong with it),
+        # then whether it applies to the running episode and the step the driver waits for
         if msg.action_dim != 7:
             return None, f"action_dim must be 7, got {msg.action_dim}"
         acts = np.asarray(msg.actions, dtype=np.float64)
@@ -177,6 +174,12 @@ class ArmDriver(LifecycleNode):
             return None, "actions contain NaN or inf"
         if np.any(np.abs(acts[:, :6]) > ACTION_LIMIT) or np.any((acts[:, 6] < -1e-6) | (acts[:, 6] > 1 + 1e-6)):
             return None, f"actions out of range (|delta| <= {ACTION_LIMIT.tolist()}, gripper in [0, 1])"
+        if not self.active or self.env is None:
+            return None, f"no episode is running (command for episode {msg.episode_id})"
+        if msg.episode_id != self.episode_id:
+            return None, f"unknown episode id {msg.episode_id} (running {self.episode_id})"
+        if msg.step_id != self.expected_step:
+            return None, f"step id {msg.step_id} is not the expected {self.expected_step}"
         return acts, ""
 
     def _on_action(self, msg: ActionSegment) -> None:

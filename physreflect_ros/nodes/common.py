@@ -129,3 +129,49 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
 def stamp_now(node: Node) -> Any:
     """builtin_interfaces/Time of the node's clock now."""
     return node.get_clock().now().to_msg()
+
+
+# commands must not be displaced from a reader's history by a flood on the same topic
+COMMAND_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+
+
+class RejectLog:
+    """Counts rejected inputs per kind and logs them, throttled so a flood cannot stall the node.
+
+    The first `burst` rejections of each reason (the reason text with its numbers removed) are
+    logged one by one; after that at most one line per `period_s` with the number suppressed
+    meanwhile. Counts per kind stay exact either way.
+    """
+
+    def __init__(self, node: Node, burst: int = 20, period_s: float = 1.0) -> None:
+        self.node = node
+        self.burst = burst
+        self.period_s = period_s
+        self.counts: dict[str, int] = {}
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._seen: dict[str, int] = {}
+
+    @property
+    def total(self) -> int:
+        """All rejections so far."""
+        return sum(self.counts.values())
+
+    def __call__(self, kind: str, reason: str) -> None:
+        """Count one rejection of `kind` and log its reason (throttled)."""
+        import re
+        import time
+
+        n = self.counts.get(kind, 0) + 1
+        self.counts[kind] = n
+        key = kind + ":" + re.sub(r"[-+.\d]+", "#", reason)
+        seen = self._seen.get(key, 0) + 1
+        self._seen[key] = seen
+        now = time.monotonic()
+        if seen > self.burst and now - self._last.get(key, 0.0) < self.period_s:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return
+        self._last[key] = now
+        extra = self._suppressed.pop(key, 0)
+        more = f" ({extra} more since the last report)" if extra else ""
+        self.node.get_logger().warning(f"rejected {kind} (#{n}): {reason}{more}")

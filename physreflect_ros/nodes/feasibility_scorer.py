@@ -20,6 +20,7 @@ from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
     Param,
+    RejectLog,
     Topics,
     declare_parameters,
     run_node,
@@ -45,7 +46,7 @@ class FeasibilityScorerNode(Node):
         self.selector = None
         self.key: tuple[int, int] | None = None  # (episode, step) of the open selection
         self.decided: set[tuple[int, int]] = set()
-        self.rejected = 0
+        self.rejects = RejectLog(self)
         self.pub_energy = self.create_publisher(EnergyReport, Topics.ENERGY, RELIABLE_QOS)
         self.pub_action = self.create_publisher(ActionSegment, Topics.ACTION, RELIABLE_QOS)
         self.pub_resample = self.create_publisher(ResampleRequest, Topics.RESAMPLE, RELIABLE_QOS)
@@ -53,8 +54,7 @@ class FeasibilityScorerNode(Node):
         self.create_subscription(EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
 
     def _reject(self, why: str) -> None:
-        self.rejected += 1
-        self.get_logger().warning(f"rejected candidate set (#{self.rejected}): {why}")
+        self.rejects("candidate set", why)
 
     def _on_status(self, msg: EpisodeStatus) -> None:
         if msg.event == EpisodeStatus.EVENT_START and msg.episode_id != self.episode_id:

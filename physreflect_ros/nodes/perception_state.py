@@ -13,7 +13,7 @@ import numpy as np
 from physreflect_msgs.msg import AbstractState, ArmObservation
 from rclpy.node import Node
 
-from physreflect_ros.nodes.common import RELIABLE_QOS, Param, Topics, declare_parameters, run_node, stamp_now
+from physreflect_ros.nodes.common import RELIABLE_QOS, Param, RejectLog, Topics, declare_parameters, run_node, stamp_now
 from physreflect_ros.sim.perception import HISTORY_LEN, STATE_SPEC, Obs, perceive
 
 PARAMS = (
@@ -30,7 +30,7 @@ class PerceptionState(Node):
         self.params = declare_parameters(self, PARAMS)
         self.history: list[Obs] = []
         self.episode_id: int | None = None
-        self.rejected = 0
+        self.rejects = RejectLog(self)
         self.pub = self.create_publisher(AbstractState, Topics.STATE, RELIABLE_QOS)
         self.create_subscription(ArmObservation, Topics.OBSERVATION, self._on_obs, RELIABLE_QOS)
         spec = STATE_SPEC
@@ -40,8 +40,7 @@ class PerceptionState(Node):
         self._stops = [b for _, b in spec.blocks.values()]
 
     def _reject(self, why: str) -> None:
-        self.rejected += 1
-        self.get_logger().warning(f"rejected observation (#{self.rejected}): {why}")
+        self.rejects("observation", why)
 
     def _on_obs(self, m: ArmObservation) -> None:
         arrays = {k: np.asarray(getattr(m, k), dtype=np.float64) for k in (*_SIZES, "objects", "goals", "present")}

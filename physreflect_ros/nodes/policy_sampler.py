@@ -19,6 +19,7 @@ from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
     Param,
+    RejectLog,
     Topics,
     declare_parameters,
     run_node,
@@ -41,7 +42,7 @@ class PolicySampler(Node):
         self.states: dict[tuple[int, int], np.ndarray] = {}  # (episode, step) -> s_t
         self.next_step = 0
         self.sampled: set[tuple[int, int]] = set()
-        self.rejected = 0
+        self.rejects = RejectLog(self)
         self.pub = self.create_publisher(CandidateSet, Topics.CANDIDATES, RELIABLE_QOS)
         self.create_subscription(EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
         self.create_subscription(AbstractState, Topics.STATE, self._on_state, RELIABLE_QOS)
@@ -49,8 +50,7 @@ class PolicySampler(Node):
         self.create_subscription(ResampleRequest, Topics.RESAMPLE, self._on_resample, RELIABLE_QOS)
 
     def _reject(self, what: str, why: str) -> None:
-        self.rejected += 1
-        self.get_logger().warning(f"rejected {what} (#{self.rejected}): {why}")
+        self.rejects(what, why)
 
     def _on_status(self, msg: EpisodeStatus) -> None:
         if msg.event != EpisodeStatus.EVENT_START or msg.episode_id == self.episode_id:
@@ -139,7 +139,7 @@ class PolicySampler(Node):
 
     def stats(self) -> dict[str, Any]:
         """Counters for tests and logs."""
-        return {"rejected": self.rejected, "episode": self.episode_id, "next_step": self.next_step}
+        return {"rejected": self.rejects.total, "episode": self.episode_id, "next_step": self.next_step}
 
 
 def main(args: list[str] | None = None) -> int:

@@ -20,7 +20,15 @@ from rclpy.node import Node
 from physreflect_ros.core.guidance import lookup, token_id
 from physreflect_ros.graph.records import transition_record
 from physreflect_ros.msgconv import to_rclpy
-from physreflect_ros.nodes.common import LATCHED_QOS, RELIABLE_QOS, Topics, declare_parameters, run_node, stamp_now
+from physreflect_ros.nodes.common import (
+    LATCHED_QOS,
+    RELIABLE_QOS,
+    RejectLog,
+    Topics,
+    declare_parameters,
+    run_node,
+    stamp_now,
+)
 from physreflect_ros.nodes.decision_params import DECISION_PARAMS, build_controller
 
 PARAMS = DECISION_PARAMS
@@ -37,11 +45,12 @@ class ReflectorNode(Node):
         self.spec = self.controller.spec
         self.episode_id: int | None = None
         self.task = ""
-        self.segments: dict[tuple[int, int], ActionSegment] = {}
+        # every well-formed ActionSegment seen per step: the StepReport tells which one the driver ran
+        self.segments: dict[tuple[int, int], list[ActionSegment]] = {}
         self.reports: dict[tuple[int, int], StepReport] = {}
         self.states: dict[tuple[int, int], np.ndarray] = {}
         self.done_steps: set[tuple[int, int]] = set()
-        self.rejected = 0
+        self.rejects = RejectLog(self)
         self.pub_guidance = self.create_publisher(Guidance, Topics.GUIDANCE, RELIABLE_QOS)
         self.pub_transition = self.create_publisher(Transition, Topics.TRANSITION, RELIABLE_QOS)
         self.create_subscription(ActionSegment, Topics.ACTION, self._on_segment, RELIABLE_QOS)
@@ -50,8 +59,7 @@ class ReflectorNode(Node):
         self.create_subscription(EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
 
     def _reject(self, what: str, why: str) -> None:
-        self.rejected += 1
-        self.get_logger().warning(f"rejected {what} (#{self.rejected}): {why}")
+        self.rejects(what, why)
 
     def _on_status(self, msg: EpisodeStatus) -> None:
         if msg.event == EpisodeStatus.EVENT_START and msg.episode_id != self.episode_id:
@@ -67,11 +75,33 @@ class ReflectorNode(Node):
             store.pop(next(iter(store)))
 
     def _on_segment(self, msg: ActionSegment) -> None:
-        self.segments[(msg.episode_id, msg.step_id)] = msg
+        acts = np.asarray(msg.actions, dtype=np.float32)
+        pred = np.asarray(msg.predicted_next_state, dtype=np.float32)
+        key = (msg.episode_id, msg.step_id)
+        why = ""
+        if msg.action_dim != 7 or msg.horizon < 1 or acts.size != msg.horizon * 7:
+            why = f"horizon {msg.horizon} x action_dim {msg.action_dim} does not match {acts.size} values"
+        elif not np.all(np.isfinite(acts)) or not np.all(np.isfinite(pred)):
+            why = "actions or predicted state contain NaN or inf"
+        elif pred.size not in (0, self.spec.dim):
+            why = f"predicted_next_state has {pred.size} values, expected 0 or {self.spec.dim}"
+        elif key in self.done_steps or len(self.segments.get(key, ())) >= 8:
+            why = f"too many ActionSegments for episode {key[0]} step {key[1]}"
+        if why:
+            self._reject("action segment", why)
+            return
+        self.segments.setdefault(key, []).append(msg)
         self._bounded(self.segments)
         self._try(msg.episode_id, msg.step_id)
 
     def _on_report(self, msg: StepReport) -> None:
+        n = int(msg.execute_steps)
+        if n < 1 or len(msg.applied_actions) != 7 * n or len(msg.commanded_actions) != 7 * n:
+            self._reject("step report", f"{n} executed steps do not match the action arrays")
+            return
+        if len(msg.diagnostic_names) != len(msg.diagnostics):
+            self._reject("step report", "diagnostic names and values differ in length")
+            return
         self.reports[(msg.episode_id, msg.step_id)] = msg
         self._bounded(self.reports)
         self._try(msg.episode_id, msg.step_id)
@@ -90,15 +120,30 @@ class ReflectorNode(Node):
         key = (episode, step)
         if step < 0 or key in self.done_steps or episode != self.episode_id:
             return
-        seg, rep = self.segments.get(key), self.reports.get(key)
+        rep = self.reports.get(key)
         s_t, s_next = self.states.get(key), self.states.get((episode, step + 1))
-        if seg is None or rep is None or s_t is None or s_next is None:
+        if rep is None or s_t is None or s_next is None:
+            return
+        seg = self._executed(self.segments.get(key, []), rep)
+        if seg is None:
             return
         self.done_steps.add(key)
         self._emit(seg, rep, s_t, s_next)
         for store in (self.segments, self.reports):
             store.pop(key, None)
         self.states.pop(key, None)
+
+    @staticmethod
+    def _executed(candidates: list[ActionSegment], rep: StepReport) -> ActionSegment | None:
+        """The segment the driver executed: its first actions are the report's commanded actions."""
+        cmd = np.asarray(rep.commanded_actions, dtype=np.float32)
+        for seg in candidates:
+            acts = np.asarray(seg.actions, dtype=np.float32)
+            if rep.held and seg.hold:
+                return seg
+            if acts.size >= cmd.size and np.array_equal(acts[: cmd.size], cmd):
+                return seg
+        return None
 
     def _emit(self, seg: ActionSegment, rep: StepReport, s_t: np.ndarray, s_next: np.ndarray) -> None:
         ctrl = self.controller

@@ -1,0 +1,179 @@
+"""`physreflect collect`: roll out experts / noisy experts / the policy and write Transition bags.
+
+Every episode runs through graph.episode.run_episode (the runner the ROS graph mirrors), and each
+executed step's Transition record goes straight into a BagWriter, so these bags hold exactly what
+the graph records. One bag folder per task: OUT/<task>/ (rosbag2 MCAP + metadata.yaml).
+
+  --kind hq   the scripted expert only (D_hq)
+  --kind mix  a fixed rotation of sources per episode (D_mix):
+              without --policy: expert, noisy_expert, noisy_expert (1/3 expert, 2/3 noisy)
+              with --policy MODEL_DIR: expert, noisy_expert, policy (the policy variant 'base')
+
+Seeds: episode e of task T uses sim seed SeedSequence([seed, crc32(T), e, kind code]) (kind code 0
+for hq, 1 for mix), so hq and mix never share a scene and every episode is reproducible alone.
+Episode ids in the bag are e + 100000 * task index.
+
+Bootstrap (the built-in policy needs data before it can be rolled out):
+  physreflect collect --task all --kind mix --episodes N --out bags/mix      # expert + noisy expert
+  physreflect collect --task all --kind hq  --episodes M --out bags/hq
+  physreflect train phase1 --mix bags/mix --hq bags/hq --out models/full
+  # optional second round with on-policy data, then retrain:
+  physreflect collect --task all --kind mix --episodes N --policy models --out bags/mix2 --seed 1
+  physreflect train phase1 --mix bags/mix bags/mix2 --hq bags/hq --out models/full
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import zlib
+from pathlib import Path
+from typing import Any
+
+TASK_IDS = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")
+KIND_CODE = {"hq": 0, "mix": 1, "eval": 2}
+MIX_ROTATION = ("expert", "noisy_expert", "noisy_expert")
+MIX_ROTATION_POLICY = ("expert", "noisy_expert", "policy")
+EPISODE_ID_STRIDE = 100_000
+
+
+def episode_seed(base: int, task: str, episode: int, kind: str = "hq") -> int:
+    """Sim seed of episode `episode` of `task`: a pure function of (base seed, task, episode, kind)."""
+    import numpy as np
+
+    ss = np.random.SeedSequence([int(base) & 0xFFFFFFFF, zlib.crc32(task.encode()), int(episode), KIND_CODE[kind]])
+    return int(ss.generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def episode_source(kind: str, episode: int, with_policy: bool) -> str:
+    """Which actor runs episode e of a dataset kind."""
+    if kind == "hq":
+        return "expert"
+    rot = MIX_ROTATION_POLICY if with_policy else MIX_ROTATION
+    return rot[episode % len(rot)]
+
+
+def register(subparsers: Any) -> None:
+    """Add the `collect` parser."""
+    p = subparsers.add_parser(
+        "collect",
+        help="roll out experts / policy and write Transition bags (D_hq, D_mix)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--task", default="all", help=f"one of {', '.join(TASK_IDS)} or 'all' (default)")
+    p.add_argument(
+        "--kind", choices=("hq", "mix"), default="hq", help="hq: expert only; mix: expert + noisy (+ policy)"
+    )
+    p.add_argument("--episodes", type=int, default=20, help="episodes per task (default 20)")
+    p.add_argument("--out", type=Path, required=True, help="output folder; one bag folder per task inside")
+    p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    p.add_argument("--policy", type=Path, default=None, help="models dir for policy rollouts in mix (variant base)")
+    p.add_argument("--disturbances", default="none", help="disturbance level: none (default), mild, strong")
+    p.add_argument("--no-sim-state", action="store_true", help="do not store the simulator state per step")
+    p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
+    p.add_argument("--json", action="store_true", help="print the per-task summary as one JSON object")
+    p.set_defaults(func=_collect)
+
+
+def collect(
+    tasks: list[str],
+    kind: str,
+    episodes: int,
+    out: Path,
+    *,
+    seed: int = 0,
+    policy_dir: Path | None = None,
+    disturbances: str = "none",
+    record_sim_state: bool = True,
+    progress: bool = True,
+) -> dict[str, dict[str, Any]]:
+    """Collect `episodes` per task into out/<task>/; returns per-task counts and success rates."""
+    from tqdm import tqdm
+
+    from physreflect_ros.bag.writer import BagWriter
+    from physreflect_ros.graph.episode import run_episode
+
+    controller = None
+    if policy_dir is not None and kind == "mix":
+        from physreflect_ros.core.controller import ExecutionConfig
+        from physreflect_ros.graph.factory import load_controller
+
+        controller = load_controller(policy_dir, ExecutionConfig(variant="base"))
+    out.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, dict[str, Any]] = {}
+    bar = tqdm(total=len(tasks) * episodes, desc=f"collect {kind}", disable=not progress, dynamic_ncols=True)
+    for task in tasks:
+        ti = TASK_IDS.index(task)
+        bag_dir = out / task
+        if bag_dir.exists():
+            msg = f"{bag_dir} exists; choose a fresh --out"
+            raise FileExistsError(msg)
+        per_src: dict[str, list[int]] = {}
+        steps = 0
+        t0 = time.perf_counter()
+        with BagWriter(bag_dir) as writer:
+            writer.set_custom("physreflect.collect", json.dumps({"task": task, "kind": kind, "seed": seed,
+                                                                  "episodes": episodes}))
+            for e in range(episodes):
+                src = episode_source(kind, e, controller is not None)
+                res = run_episode(
+                    task,
+                    episode_seed(seed, task, e, kind),
+                    source=src,
+                    controller=controller if src == "policy" else None,
+                    disturbances=disturbances,
+                    episode_id=ti * EPISODE_ID_STRIDE + e,
+                    sink=writer.write_plain,
+                    record_sim_state=record_sim_state,
+                )
+                per_src.setdefault(src, []).append(int(res.success))
+                steps += res.steps
+                bar.update(1)
+                bar.set_postfix(task=task, ok=f"{sum(sum(v) for v in per_src.values())}/{e + 1}", refresh=False)
+        n_ok = sum(sum(v) for v in per_src.values())
+        summary[task] = {
+            "episodes": episodes,
+            "transitions": steps,
+            "success": n_ok,
+            "success_rate": n_ok / max(1, episodes),
+            "by_source": {k: {"episodes": len(v), "success": sum(v)} for k, v in per_src.items()},
+            "bag": str(bag_dir),
+            "wall_s": round(time.perf_counter() - t0, 2),
+        }
+    bar.close()
+    return summary
+
+
+def _collect(args: argparse.Namespace) -> int:
+    if args.task == "all":
+        tasks = list(TASK_IDS)
+    elif args.task in TASK_IDS:
+        tasks = [args.task]
+    else:
+        print(f"error: unknown task {args.task!r}; known: {', '.join(TASK_IDS)} or all", file=sys.stderr)
+        return 2
+    if args.episodes < 1:
+        print("error: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    if args.policy is not None and args.kind != "mix":
+        print("error: --policy only applies to --kind mix", file=sys.stderr)
+        return 2
+    try:
+        summary = collect(
+            tasks, args.kind, args.episodes, args.out, seed=args.seed, policy_dir=args.policy,
+            disturbances=args.disturbances, record_sim_state=not args.no_sim_state, progress=not args.no_progress,
+        )
+    except (FileExistsError, OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    for task, s in summary.items():
+        srcs = ", ".join(f"{k} {v['success']}/{v['episodes']}" for k, v in s["by_source"].items())
+        print(f"{task:14s} success {s['success']}/{s['episodes']} ({100 * s['success_rate']:.0f}%)  "
+              f"[{srcs}]  {s['transitions']} transitions  {s['wall_s']:.1f}s  -> {s['bag']}")
+    return 0

@@ -1,0 +1,72 @@
+"""`physreflect train phase1 | eval | rollout` on bags: a tiny end-to-end run (seconds)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from physreflect_ros.cli.main import main
+from physreflect_ros.core.checkpoint import load_checkpoint
+from physreflect_ros.sim.perception import STATE_SPEC
+
+TINY = """phase1:
+  epochs_joint: 1
+  epochs_refine: 1
+  epochs_align: 1
+  align_steps_per_epoch: 2
+  hidden: [16, 16]
+  policy_hidden: [16, 16]
+  n_components: 2
+  text_dim: 8
+  holdout_fraction: 0.34
+"""
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("train")
+    for kind, n in (("hq", 3), ("mix", 2)):
+        assert main(["collect", "--task", "shelf_insert", "--kind", kind, "--episodes", str(n),
+                     "--out", str(root / kind), "--no-progress"]) == 0
+    (root / "tiny.yaml").write_text(TINY)
+    models = root / "models"
+    for extra, name in (([], "full"), (["--ct"], "ct")):
+        assert main(["train", "phase1", "--mix", str(root / "mix"), str(root / "hq"), "--hq", str(root / "hq"),
+                     "--config", str(root / "tiny.yaml"), "--out", str(models / name), "--threads", "1",
+                     "--no-progress", *extra]) == 0
+    return models
+
+
+def test_phase1_from_bags_writes_checkpoint_eval_set_and_metrics(trained: Path) -> None:
+    full = trained / "full"
+    for f in ("checkpoint.pt", "metrics.json", "loss_curves.png", "eval_set.npz"):
+        assert (full / f).is_file(), f
+    raw = torch.load(full / "checkpoint.pt", weights_only=True)
+    assert raw["variant"] == "full" and raw["state_digest"] == STATE_SPEC.digest
+    b = load_checkpoint(trained / "ct" / "checkpoint.pt", STATE_SPEC, expected_variant="ct")
+    assert b.tau_delta is not None and b.tau_delta.scale is not None and b.tau_e > 0
+    assert b.config["lambda_cyc"] == 0.0
+    m = json.loads((full / "metrics.json").read_text())
+    assert "eval" in m and "auroc" in m["eval"] and m["wall_s"]["train"] > 0
+
+
+def test_eval_json_is_flat_with_required_keys(trained: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    capsys.readouterr()
+    assert main(["train", "eval", "--model", str(trained / "full"), "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    for k in ("forward_mse", "inverse_mse", "cycle_error", "auroc", "false_accept_rate", "tau_e"):
+        assert isinstance(ev[k], float), k
+    assert all(not isinstance(v, dict | list) for v in ev.values())
+    assert 0.0 <= ev["auroc"] <= 1.0 and ev["n_infeasible"] > 0
+    assert main(["train", "eval", "--model", str(trained / "missing")]) == 1
+
+
+def test_rollout_cli_reports_per_task_success(trained: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    capsys.readouterr()
+    assert main(["train", "rollout", "--model-dir", str(trained), "--variant", "base", "--task", "shelf_insert",
+                 "--episodes", "1", "--json", "--no-progress"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["tasks"]["shelf_insert"]["episodes"] == 1 and 0.0 <= out["success_rate"] <= 1.0
