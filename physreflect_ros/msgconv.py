@@ -5,6 +5,7 @@ Used by the nodes (thin adapters) and tests. Imports the generated message modul
 
 from __future__ import annotations
 
+import array
 import importlib
 from typing import Any
 
@@ -25,6 +26,23 @@ _SEQ_DTYPES = {
     "float": "float32",
     "double": "float64",
 }
+
+
+# numpy dtype -> array.array typecode of the generated message's numeric sequences
+_TYPECODES = {"float32": "f", "float64": "d", "uint8": "B", "int8": "b", "uint16": "H", "int16": "h",
+              "uint32": "I", "int32": "i", "uint64": "Q", "int64": "q"}
+
+
+def as_array(values: Any, dtype: str) -> array.array:
+    """array.array of a numeric sequence, built from bytes.
+
+    The generated setters store an array.array as it is; anything else is converted element by
+    element in Python, which for candidate sets and transitions cost more than the DDS hop.
+    """
+    arr = np.ascontiguousarray(np.asarray(values, dtype=dtype).reshape(-1))
+    out = array.array(_TYPECODES[dtype])
+    out.frombytes(arr.tobytes())
+    return out
 
 
 def message_class(typename: str) -> type:
@@ -58,9 +76,11 @@ def to_rclpy(plain: dict[str, Any], cls: type) -> Any:
         inner = _seq_inner(ftype)
         if inner is not None:
             if inner in _SEQ_DTYPES:
-                arr = np.asarray(value, dtype=_SEQ_DTYPES[inner]).reshape(-1)
-                # rclpy accepts array.array/np arrays for numeric sequences, lists for bool
-                setattr(msg, name, arr.tolist() if inner == "boolean" else arr)
+                dtype = _SEQ_DTYPES[inner]
+                if inner == "boolean":  # bool sequences are plain lists in rclpy
+                    setattr(msg, name, [bool(v) for v in np.asarray(value).reshape(-1)])
+                else:
+                    setattr(msg, name, as_array(value, dtype))
             elif "/" in inner:
                 sub = message_class(inner)
                 setattr(msg, name, [to_rclpy(v, sub) for v in value])

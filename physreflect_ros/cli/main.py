@@ -26,6 +26,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "eval",
     "monitor",
     "bag",
+    "bench",
     "info",
 )
 

@@ -153,6 +153,21 @@ class Launcher:
                 pass
         return out
 
+    def cpu_seconds(self) -> dict[str, float | None]:
+        """CPU time (user + system) each live node process has used so far, s."""
+        tick = os.sysconf("SC_CLK_TCK")
+        out: dict[str, float | None] = {}
+        for n in self.nodes:
+            out[n.spec.name] = None
+            if n.proc is None or not n.alive:
+                continue
+            try:
+                fields = Path(f"/proc/{n.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                out[n.spec.name] = (int(fields[11]) + int(fields[12])) / tick
+            except (OSError, IndexError, ValueError):
+                pass
+        return out
+
     def status(self) -> list[dict[str, object]]:
         """One row per node: name, pid, alive, exit code, restarts, uptime."""
         now = time.monotonic()

@@ -30,6 +30,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from sensor_msgs.msg import Image, JointState
 
 from physreflect_ros.graph.records import diagnostics_arrays
+from physreflect_ros.msgconv import as_array
 from physreflect_ros.nodes.common import (
     COMMAND_QOS,
     LATCHED_QOS,
@@ -38,9 +39,11 @@ from physreflect_ros.nodes.common import (
     Param,
     RejectLog,
     Topics,
+    advertise,
     declare_parameters,
     run_node,
     stamp_now,
+    subscribe,
 )
 
 # action bounds a command must respect (m, rad, gripper); the controller clamps tighter limits itself
@@ -94,15 +97,15 @@ class ArmDriver(LifecycleNode):
         """Create publishers, subscriptions and timers (the MuJoCo model is built per episode)."""
         import physreflect_ros.sim.env  # noqa: F401  (fail here, not at the first episode)
 
-        self.pub_obs = self.create_publisher(ArmObservation, Topics.OBSERVATION, RELIABLE_QOS)
-        self.pub_report = self.create_publisher(StepReport, Topics.STEP_REPORT, RELIABLE_QOS)
-        self.pub_status = self.create_publisher(EpisodeStatus, Topics.EPISODE_STATUS, LATCHED_QOS)
-        self.pub_joints = self.create_publisher(JointState, Topics.JOINT_STATES, SENSOR_QOS)
-        self.pub_wrench = self.create_publisher(WrenchStamped, Topics.WRENCH, SENSOR_QOS)
-        self.pub_poses = self.create_publisher(PoseArray, Topics.OBJECT_POSES, SENSOR_QOS)
-        self.pub_image = self.create_publisher(Image, Topics.IMAGE_OVERHEAD, SENSOR_QOS)
-        self.create_subscription(ActionSegment, Topics.ACTION, self._on_action, COMMAND_QOS)
-        self.create_subscription(EpisodeCommand, Topics.EPISODE_COMMAND, self._on_command, COMMAND_QOS)
+        self.pub_obs = advertise(self, ArmObservation, Topics.OBSERVATION, RELIABLE_QOS)
+        self.pub_report = advertise(self, StepReport, Topics.STEP_REPORT, RELIABLE_QOS)
+        self.pub_status = advertise(self, EpisodeStatus, Topics.EPISODE_STATUS, LATCHED_QOS)
+        self.pub_joints = advertise(self, JointState, Topics.JOINT_STATES, SENSOR_QOS)
+        self.pub_wrench = advertise(self, WrenchStamped, Topics.WRENCH, SENSOR_QOS)
+        self.pub_poses = advertise(self, PoseArray, Topics.OBJECT_POSES, SENSOR_QOS)
+        self.pub_image = advertise(self, Image, Topics.IMAGE_OVERHEAD, SENSOR_QOS)
+        subscribe(self, ActionSegment, Topics.ACTION, self._on_action, COMMAND_QOS)
+        subscribe(self, EpisodeCommand, Topics.EPISODE_COMMAND, self._on_command, COMMAND_QOS)
         self.create_timer(0.05, self._watchdog)
         if self.params["sensor_rate_hz"] > 0:
             self.create_timer(1.0 / self.params["sensor_rate_hz"], self._publish_sensors)
@@ -218,8 +221,8 @@ class ArmDriver(LifecycleNode):
         rep.header.frame_id = "base"
         rep.episode_id, rep.step_id = self.episode_id, msg.step_id
         rep.execute_steps, rep.action_dim = len(applied), 7
-        rep.commanded_actions = acts[: len(applied)].astype(np.float32).reshape(-1)
-        rep.applied_actions = np.stack(applied).reshape(-1)
+        rep.commanded_actions = as_array(acts[: len(applied)], "float32")
+        rep.applied_actions = as_array(np.stack(applied), "float32")
         rep.clamped, rep.clamp_reasons = bool(clamp_reasons), list(clamp_reasons)
         rep.held = bool(msg.hold)
         rep.stage_index, rep.stage_name = int(out.stage), out.stage_name
@@ -228,8 +231,8 @@ class ArmDriver(LifecycleNode):
         done = bool(out.done) or env.step_count >= self.max_steps
         rep.success, rep.done, rep.failed = bool(out.success), done, bool(out.info.get("failed", False))
         rep.events = [_event_text(e) for e in events]
-        rep.diagnostic_names, rep.diagnostics = names, values
-        rep.sim_state_before = np.asarray(sim_state, dtype=np.float64)
+        rep.diagnostic_names, rep.diagnostics = names, as_array(values, "float32")
+        rep.sim_state_before = as_array(sim_state, "float64")
         self.pub_report.publish(rep)
         self.expected_step += 1
         self.success = rep.success
@@ -326,8 +329,8 @@ class ArmDriver(LifecycleNode):
         self.pub_image.publish(img)
 
 
-def _f64(x: Any) -> np.ndarray:
-    return np.asarray(x, dtype=np.float64).reshape(-1)
+def _f64(x: Any) -> Any:
+    return as_array(x, "float64")
 
 
 def _event_text(e: dict[str, Any]) -> str:

@@ -9,6 +9,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -16,8 +17,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 # QoS by stream: sensors best effort and shallow; decisions reliable; configuration latched
 SENSOR_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
 RELIABLE_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+# depth 10: several statuses can be published within one step (stage, end), none may be overwritten
 LATCHED_QOS = QoSProfile(
-    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
     history=HistoryPolicy.KEEP_LAST,
 )
 
@@ -175,3 +177,20 @@ class RejectLog:
         extra = self._suppressed.pop(key, 0)
         more = f" ({extra} more since the last report)" if extra else ""
         self.node.get_logger().warning(f"rejected {kind} (#{n}): {reason}{more}")
+
+
+def subscribe(node: Node, msg_type: Any, topic: str, callback: Callable[..., None], qos: QoSProfile, *,
+              raw: bool = False) -> Any:
+    """create_subscription without the default QoS-event handlers.
+
+    Each default handler is one more waitable that rclpy's executor rebuilds into its wait set on
+    every callback; without them the graph spends measurably less CPU per decision step.
+    """
+    return node.create_subscription(msg_type, topic, callback, qos, raw=raw,
+                                    event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+
+
+def advertise(node: Node, msg_type: Any, topic: str, qos: QoSProfile) -> Any:
+    """create_publisher without the default QoS-event handlers (see subscribe)."""
+    return node.create_publisher(msg_type, topic, qos,
+                                 event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))

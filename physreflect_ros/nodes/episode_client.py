@@ -15,7 +15,7 @@ import rclpy
 from physreflect_msgs.msg import EpisodeCommand, EpisodeStatus, Transition
 from rclpy.node import Node
 
-from physreflect_ros.nodes.common import LATCHED_QOS, RELIABLE_QOS, Topics, stamp_now
+from physreflect_ros.nodes.common import LATCHED_QOS, RELIABLE_QOS, Topics, advertise, stamp_now, subscribe
 
 
 @dataclass
@@ -55,14 +55,14 @@ class EpisodeClient(Node):
 
     def __init__(self, node_name: str = "episode_client") -> None:
         super().__init__(node_name)
-        self.pub = self.create_publisher(EpisodeCommand, Topics.EPISODE_COMMAND, RELIABLE_QOS)
+        self.pub = advertise(self, EpisodeCommand, Topics.EPISODE_COMMAND, RELIABLE_QOS)
         self.status: dict[int, EpisodeStatus] = {}
         self.transitions: dict[int, int] = {}
         self.resamples: dict[int, int] = {}
         self.reflections: dict[int, int] = {}
         self.last_status: EpisodeStatus | None = None
-        self.create_subscription(EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
-        self.create_subscription(Transition, Topics.TRANSITION, self._on_transition, RELIABLE_QOS)
+        subscribe(self, EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
+        subscribe(self, Transition, Topics.TRANSITION, self._on_transition, RELIABLE_QOS)
 
     def _on_status(self, msg: EpisodeStatus) -> None:
         self.last_status = msg

@@ -16,15 +16,18 @@ import numpy as np
 from physreflect_msgs.msg import ActionSegment, CandidateSet, EnergyReport, EpisodeStatus, ResampleRequest
 from rclpy.node import Node
 
+from physreflect_ros.msgconv import as_array
 from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
     Param,
     RejectLog,
     Topics,
+    advertise,
     declare_parameters,
     run_node,
     stamp_now,
+    subscribe,
 )
 from physreflect_ros.nodes.decision_params import DECISION_PARAMS, build_controller
 
@@ -47,11 +50,11 @@ class FeasibilityScorerNode(Node):
         self.key: tuple[int, int] | None = None  # (episode, step) of the open selection
         self.decided: set[tuple[int, int]] = set()
         self.rejects = RejectLog(self)
-        self.pub_energy = self.create_publisher(EnergyReport, Topics.ENERGY, RELIABLE_QOS)
-        self.pub_action = self.create_publisher(ActionSegment, Topics.ACTION, RELIABLE_QOS)
-        self.pub_resample = self.create_publisher(ResampleRequest, Topics.RESAMPLE, RELIABLE_QOS)
-        self.create_subscription(CandidateSet, Topics.CANDIDATES, self._on_candidates, RELIABLE_QOS)
-        self.create_subscription(EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
+        self.pub_energy = advertise(self, EnergyReport, Topics.ENERGY, RELIABLE_QOS)
+        self.pub_action = advertise(self, ActionSegment, Topics.ACTION, RELIABLE_QOS)
+        self.pub_resample = advertise(self, ResampleRequest, Topics.RESAMPLE, RELIABLE_QOS)
+        subscribe(self, CandidateSet, Topics.CANDIDATES, self._on_candidates, RELIABLE_QOS)
+        subscribe(self, EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
 
     def _reject(self, why: str) -> None:
         self.rejects("candidate set", why)
@@ -112,7 +115,7 @@ class FeasibilityScorerNode(Node):
         out.episode_id, out.step_id = msg.episode_id, msg.step_id
         seg = np.asarray(decided.segment, dtype=np.float32)
         out.horizon, out.action_dim = int(seg.shape[0]), 7
-        out.actions = seg.reshape(-1)
+        out.actions = as_array(seg, "float32")
         out.execute_steps = min(int(self.params["execute_steps"]), int(seg.shape[0]))
         out.hold = decided.fallback is not None and decided.fallback.value == "hold"
         out.energy = float(decided.energy)
@@ -121,7 +124,7 @@ class FeasibilityScorerNode(Node):
         out.fallback = "" if decided.fallback is None else decided.fallback.value
         out.instruction, out.guidance_token = msg.instruction, msg.guidance_token
         pred = self.controller.predicted_next(decided.predicted_states)
-        out.predicted_next_state = np.zeros(0, dtype=np.float32) if pred is None else pred
+        out.predicted_next_state = as_array(np.zeros(0) if pred is None else pred, "float32")
         self.pub_action.publish(out)
 
     def _publish_energy(self, msg: CandidateSet, res: object, decided: object, latency: float) -> None:
@@ -130,7 +133,7 @@ class FeasibilityScorerNode(Node):
         rep.episode_id, rep.step_id, rep.attempt = msg.episode_id, msg.step_id, msg.attempt
         rep.k, rep.horizon, rep.state_dim = msg.k, msg.horizon, self.spec.dim
         energies = np.zeros(0, dtype=np.float32) if res is None else np.asarray(res.energies, dtype=np.float32)  # type: ignore[attr-defined]
-        rep.energies = energies
+        rep.energies = as_array(energies, "float32")
         rep.min_energy = float(np.nanmin(energies)) if energies.size else math.nan
         rep.tau_e = float(self.controller.tau_e)
         rep.feasible = bool(energies.size and rep.min_energy <= rep.tau_e)
@@ -146,7 +149,7 @@ class FeasibilityScorerNode(Node):
                 # the chosen candidate's rollout only (scored sets hold one row when selection is off)
                 i = rep.chosen_index if 0 <= rep.chosen_index < preds.shape[0] else 0
                 preds = preds[i : i + 1] if decided is not None else preds[:0]
-            rep.predicted_states = preds.reshape(-1)
+            rep.predicted_states = as_array(preds, "float32")
             rep.predicted_count = int(preds.shape[0])
         rep.variant = self.params["variant"]
         rep.latency_ms = float(latency)

@@ -13,7 +13,18 @@ import numpy as np
 from physreflect_msgs.msg import AbstractState, ArmObservation
 from rclpy.node import Node
 
-from physreflect_ros.nodes.common import RELIABLE_QOS, Param, RejectLog, Topics, declare_parameters, run_node, stamp_now
+from physreflect_ros.msgconv import as_array
+from physreflect_ros.nodes.common import (
+    RELIABLE_QOS,
+    Param,
+    RejectLog,
+    Topics,
+    advertise,
+    declare_parameters,
+    run_node,
+    stamp_now,
+    subscribe,
+)
 from physreflect_ros.sim.perception import HISTORY_LEN, STATE_SPEC, Obs, perceive
 
 PARAMS = (
@@ -31,8 +42,8 @@ class PerceptionState(Node):
         self.history: list[Obs] = []
         self.episode_id: int | None = None
         self.rejects = RejectLog(self)
-        self.pub = self.create_publisher(AbstractState, Topics.STATE, RELIABLE_QOS)
-        self.create_subscription(ArmObservation, Topics.OBSERVATION, self._on_obs, RELIABLE_QOS)
+        self.pub = advertise(self, AbstractState, Topics.STATE, RELIABLE_QOS)
+        subscribe(self, ArmObservation, Topics.OBSERVATION, self._on_obs, RELIABLE_QOS)
         spec = STATE_SPEC
         self._names = list(spec.field_names)
         self._blocks = list(spec.blocks)
@@ -77,7 +88,7 @@ class PerceptionState(Node):
         out.episode_id, out.step_id = m.episode_id, int(m.decision_step)
         out.task, out.instruction = m.task, m.instruction
         out.stage_index, out.stage_name = int(m.stage), ""
-        out.state = s
+        out.state = as_array(s, "float32")
         out.field_names, out.block_names = self._names, self._blocks
         out.block_starts, out.block_stops = self._starts, self._stops
         out.layout_digest = STATE_SPEC.digest

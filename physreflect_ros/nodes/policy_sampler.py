@@ -15,15 +15,18 @@ import numpy as np
 from physreflect_msgs.msg import AbstractState, CandidateSet, EpisodeStatus, ResampleRequest, Transition
 from rclpy.node import Node
 
+from physreflect_ros.msgconv import as_array
 from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
     Param,
     RejectLog,
     Topics,
+    advertise,
     declare_parameters,
     run_node,
     stamp_now,
+    subscribe,
 )
 from physreflect_ros.nodes.decision_params import DECISION_PARAMS, build_controller
 
@@ -43,11 +46,11 @@ class PolicySampler(Node):
         self.next_step = 0
         self.sampled: set[tuple[int, int]] = set()
         self.rejects = RejectLog(self)
-        self.pub = self.create_publisher(CandidateSet, Topics.CANDIDATES, RELIABLE_QOS)
-        self.create_subscription(EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
-        self.create_subscription(AbstractState, Topics.STATE, self._on_state, RELIABLE_QOS)
-        self.create_subscription(Transition, Topics.TRANSITION, self._on_transition, RELIABLE_QOS)
-        self.create_subscription(ResampleRequest, Topics.RESAMPLE, self._on_resample, RELIABLE_QOS)
+        self.pub = advertise(self, CandidateSet, Topics.CANDIDATES, RELIABLE_QOS)
+        subscribe(self, EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
+        subscribe(self, AbstractState, Topics.STATE, self._on_state, RELIABLE_QOS)
+        subscribe(self, Transition, Topics.TRANSITION, self._on_transition, RELIABLE_QOS)
+        subscribe(self, ResampleRequest, Topics.RESAMPLE, self._on_resample, RELIABLE_QOS)
 
     def _reject(self, what: str, why: str) -> None:
         self.rejects(what, why)
@@ -129,8 +132,8 @@ class PolicySampler(Node):
         msg.header.frame_id = "base"
         msg.episode_id, msg.step_id, msg.attempt = self.episode_id, step, attempt
         msg.k, msg.horizon, msg.action_dim = int(cands.shape[0]), int(cands.shape[1]), int(cands.shape[2])
-        msg.actions = cands.reshape(-1)
-        msg.state = state
+        msg.actions = as_array(cands, "float32")
+        msg.state = as_array(state, "float32")
         msg.instruction, msg.guidance_token = req.instruction, req.guidance_token
         msg.temperature, msg.seed = float(req.temperature), int(req.seed) & 0xFFFFFFFF
         msg.policy_backend = self.params["policy_backend"]

@@ -27,6 +27,7 @@ from physreflect_ros.nodes.common import (
     Topics,
     declare_parameters,
     run_node,
+    subscribe,
 )
 
 # topic -> (type, qos) of everything the graph publishes
@@ -96,7 +97,7 @@ class Recorder(LifecycleNode):
             full = self.resolve_topic_name(topic)
             self.writer.add_topic(full, typename, qos=qos_profile(
                 reliable=qos_kind != "sensor", transient_local=qos_kind == "latched"))
-            self._subs.append(self.create_subscription(
+            self._subs.append(subscribe(self,
                 message_class(typename), topic,
                 lambda data, info, t=full: self._on_message(t, data, info), _QOS[qos_kind], raw=True,
             ))

@@ -19,15 +19,17 @@ from rclpy.node import Node
 
 from physreflect_ros.core.guidance import lookup, token_id
 from physreflect_ros.graph.records import transition_record
-from physreflect_ros.msgconv import to_rclpy
+from physreflect_ros.msgconv import as_array, to_rclpy
 from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
     RejectLog,
     Topics,
+    advertise,
     declare_parameters,
     run_node,
     stamp_now,
+    subscribe,
 )
 from physreflect_ros.nodes.decision_params import DECISION_PARAMS, build_controller
 
@@ -51,12 +53,12 @@ class ReflectorNode(Node):
         self.states: dict[tuple[int, int], np.ndarray] = {}
         self.done_steps: set[tuple[int, int]] = set()
         self.rejects = RejectLog(self)
-        self.pub_guidance = self.create_publisher(Guidance, Topics.GUIDANCE, RELIABLE_QOS)
-        self.pub_transition = self.create_publisher(Transition, Topics.TRANSITION, RELIABLE_QOS)
-        self.create_subscription(ActionSegment, Topics.ACTION, self._on_segment, RELIABLE_QOS)
-        self.create_subscription(StepReport, Topics.STEP_REPORT, self._on_report, RELIABLE_QOS)
-        self.create_subscription(AbstractState, Topics.STATE, self._on_state, RELIABLE_QOS)
-        self.create_subscription(EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
+        self.pub_guidance = advertise(self, Guidance, Topics.GUIDANCE, RELIABLE_QOS)
+        self.pub_transition = advertise(self, Transition, Topics.TRANSITION, RELIABLE_QOS)
+        subscribe(self, ActionSegment, Topics.ACTION, self._on_segment, RELIABLE_QOS)
+        subscribe(self, StepReport, Topics.STEP_REPORT, self._on_report, RELIABLE_QOS)
+        subscribe(self, AbstractState, Topics.STATE, self._on_state, RELIABLE_QOS)
+        subscribe(self, EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
 
     def _reject(self, what: str, why: str) -> None:
         self.rejects(what, why)
@@ -158,7 +160,7 @@ class ReflectorNode(Node):
             g.episode_id, g.step_id = seg.episode_id, seg.step_id
             entry = lookup(reflection.token)
             g.token, g.token_id, g.text, g.source = entry.token, token_id(entry.token), entry.text, reflection.source
-            g.delta, g.delta_norm = d.delta.astype(np.float32), float(d.norm)
+            g.delta, g.delta_norm = as_array(d.delta, "float32"), float(d.norm)
             g.tau_delta = float(ctrl.tau_delta.global_) if ctrl.tau_delta else math.nan
             g.confidence = float(reflection.confidence)
             g.temperature_scale = float(entry.temperature_scale)
