@@ -19,5 +19,7 @@ feasibility_scorer:
     fallback: "relax"
     # multiply the checkpoint's tau_E [0.01, 100.0]
     tau_e_scale: 1.0
+    # configure (load the models) and activate on start (no lifecycle manager needed)
+    autostart: true
     # EnergyReport carries s_hat of every candidate (else the chosen one)
     publish_all_predictions: false

@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 from geometry_msgs.msg import Pose, PoseArray, WrenchStamped
 from physreflect_msgs.msg import ActionSegment, ArmObservation, EpisodeCommand, EpisodeStatus, StepReport
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import Image, JointState
 
 from physreflect_ros.graph.records import diagnostics_arrays
@@ -36,11 +35,11 @@ from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
     SENSOR_QOS,
+    ManagedNode,
     Param,
     RejectLog,
     Topics,
     advertise,
-    declare_parameters,
     run_node,
     stamp_now,
     subscribe,
@@ -65,12 +64,11 @@ PARAMS = (
 )
 
 
-class ArmDriver(LifecycleNode):
+class ArmDriver(ManagedNode):
     """Lifecycle node owning the simulated arm (allocated in on_configure, freed in on_cleanup)."""
 
     def __init__(self, node_name: str = "arm_driver") -> None:
-        super().__init__(node_name)
-        self.params = declare_parameters(self, PARAMS)
+        super().__init__(node_name, PARAMS)
         self.env: Any = None
         self.episode_id: int | None = None
         self.seed = 0
@@ -84,16 +82,9 @@ class ArmDriver(LifecycleNode):
         self.stage_events: list[str] = []
         self._camera_ok = True
         self.success = False
-        if self.params["autostart"]:
-            self._autostart = self.create_timer(0.0, self._start_once)
-
-    def _start_once(self) -> None:
-        self.destroy_timer(self._autostart)
-        self.trigger_configure()
-        self.trigger_activate()
 
     # lifecycle ------------------------------------------------------------------------------------
-    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+    def setup(self) -> None:
         """Create publishers, subscriptions and timers (the MuJoCo model is built per episode)."""
         import physreflect_ros.sim.env  # noqa: F401  (fail here, not at the first episode)
 
@@ -112,18 +103,11 @@ class ArmDriver(LifecycleNode):
         if self.params["camera_rate_hz"] > 0:
             self.create_timer(1.0 / self.params["camera_rate_hz"], self._publish_image)
         self._publish_status(EpisodeStatus.EVENT_END, reason="")
-        return TransitionCallbackReturn.SUCCESS
 
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+    def teardown(self) -> None:
         """Free the simulator."""
         self.env = None
         self.active = False
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Free the simulator."""
-        self.env = None
-        return TransitionCallbackReturn.SUCCESS
 
     # episodes -------------------------------------------------------------------------------------
     def _on_command(self, msg: EpisodeCommand) -> None:

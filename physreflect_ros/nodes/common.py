@@ -11,6 +11,7 @@ import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -194,3 +195,55 @@ def advertise(node: Node, msg_type: Any, topic: str, qos: QoSProfile) -> Any:
     """create_publisher without the default QoS-event handlers (see subscribe)."""
     return node.create_publisher(msg_type, topic, qos,
                                  event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+
+
+class ManagedNode(LifecycleNode):
+    """A lifecycle node that allocates its resources (models, simulator, bag) in on_configure.
+
+    With the `autostart` parameter (default true) it configures and activates itself right after
+    start-up, so the graph needs no lifecycle manager; with autostart false a manager (or
+    `ros2 lifecycle set`) drives it. Subclasses implement `setup()` and may override `teardown()`.
+    """
+
+    def __init__(self, node_name: str, params: Sequence[Param]) -> None:
+        super().__init__(node_name)
+        self.params = declare_parameters(self, params)
+        if self.params.get("autostart", True):
+            self._autostart = self.create_timer(0.0, self._start_once)
+
+    def _start_once(self) -> None:
+        self.destroy_timer(self._autostart)
+        self._configure_error = ""
+        self.trigger_configure()
+        if self._configure_error:
+            # autostarted: nobody would retry, so end the process and let the launcher report it
+            raise SystemExit(1)
+        self.trigger_activate()
+
+    def setup(self) -> None:
+        """Allocate resources, create publishers/subscriptions/timers (raise to fail configure)."""
+
+    def teardown(self) -> None:
+        """Free what setup allocated."""
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Run setup(); a failure is logged and the node stays unconfigured."""
+        try:
+            self.setup()
+        except ParameterError:
+            raise
+        except Exception as exc:
+            self._configure_error = str(exc)
+            self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Run teardown()."""
+        self.teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Run teardown()."""
+        self.teardown()
+        return TransitionCallbackReturn.SUCCESS

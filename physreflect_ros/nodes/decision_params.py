@@ -23,6 +23,7 @@ DECISION_PARAMS = (
     Param("max_resamples", 2, "resampling attempts when min E > tau_E", low=0, high=20),
     Param("fallback", "relax", "what to execute when no attempt is feasible", choices=("relax", "hold")),
     Param("tau_e_scale", 1.0, "multiply the checkpoint's tau_E", low=0.01, high=100.0),
+    Param("autostart", True, "configure (load the models) and activate on start (no lifecycle manager needed)"),
 )
 
 

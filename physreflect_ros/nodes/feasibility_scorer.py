@@ -14,17 +14,16 @@ import time
 
 import numpy as np
 from physreflect_msgs.msg import ActionSegment, CandidateSet, EnergyReport, EpisodeStatus, ResampleRequest
-from rclpy.node import Node
 
 from physreflect_ros.msgconv import as_array
 from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
+    ManagedNode,
     Param,
     RejectLog,
     Topics,
     advertise,
-    declare_parameters,
     run_node,
     stamp_now,
     subscribe,
@@ -37,12 +36,14 @@ PARAMS = (
 )
 
 
-class FeasibilityScorerNode(Node):
+class FeasibilityScorerNode(ManagedNode):
     """Scores candidates and selects the segment to execute."""
 
     def __init__(self, node_name: str = "feasibility_scorer") -> None:
-        super().__init__(node_name)
-        self.params = declare_parameters(self, PARAMS)
+        super().__init__(node_name, PARAMS)
+
+    def setup(self) -> None:
+        """Load the checkpoint the variant needs (torch), then create publishers and subscriptions."""
         self.controller = build_controller(self.params)
         self.spec = self.controller.spec
         self.episode_id: int | None = None

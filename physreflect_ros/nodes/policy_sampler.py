@@ -13,17 +13,16 @@ from typing import Any
 
 import numpy as np
 from physreflect_msgs.msg import AbstractState, CandidateSet, EpisodeStatus, ResampleRequest, Transition
-from rclpy.node import Node
 
 from physreflect_ros.msgconv import as_array
 from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
+    ManagedNode,
     Param,
     RejectLog,
     Topics,
     advertise,
-    declare_parameters,
     run_node,
     stamp_now,
     subscribe,
@@ -33,12 +32,14 @@ from physreflect_ros.nodes.decision_params import DECISION_PARAMS, build_control
 PARAMS = (*DECISION_PARAMS, Param("policy_backend", "builtin", "policy backend", choices=("builtin",)))
 
 
-class PolicySampler(Node):
+class PolicySampler(ManagedNode):
     """Candidate sampling for the current episode."""
 
     def __init__(self, node_name: str = "policy_sampler") -> None:
-        super().__init__(node_name)
-        self.params = declare_parameters(self, PARAMS)
+        super().__init__(node_name, PARAMS)
+
+    def setup(self) -> None:
+        """Load the checkpoint the variant needs (torch), then create publishers and subscriptions."""
         self.controller = build_controller(self.params)
         self.spec = self.controller.spec
         self.episode_id: int | None = None

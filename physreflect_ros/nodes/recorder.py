@@ -14,18 +14,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
-
 from physreflect_ros.bag.writer import BagWriter, qos_profile
 from physreflect_ros.msgconv import message_class
 from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
     SENSOR_QOS,
+    ManagedNode,
     Param,
     ParameterError,
     Topics,
-    declare_parameters,
     run_node,
     subscribe,
 )
@@ -59,35 +57,22 @@ PARAMS = (
 )
 
 
-class Recorder(LifecycleNode):
+class Recorder(ManagedNode):
     """Lifecycle node writing the graph's topics to one bag."""
 
     def __init__(self, node_name: str = "recorder") -> None:
-        super().__init__(node_name)
-        self.params = declare_parameters(self, PARAMS)
         self.writer: BagWriter | None = None
         self._subs: list[Any] = []
         self._max_seq: dict[str, int] = {}
         self.errors = 0
-        if self.params["autostart"]:
-            self._autostart = self.create_timer(0.0, self._start_once)
+        super().__init__(node_name, PARAMS)
 
-    def _start_once(self) -> None:
-        self.destroy_timer(self._autostart)
-        self.trigger_configure()
-        self.trigger_activate()
-
-    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Open the bag and subscribe."""
+    def setup(self) -> None:
+        """Open the bag (an existing path is an error: never overwrite a recording) and subscribe."""
         path = self.params["bag_path"] or f"bags/run_{time.strftime('%Y%m%d_%H%M%S')}"
-        try:
-            self.writer = BagWriter(
-                Path(path), flush_interval_s=self.params["flush_interval_s"],
-                compression=self.params["compression"],
-            )
-        except Exception as exc:
-            self.get_logger().error(f"cannot open bag {path}: {exc}")
-            return TransitionCallbackReturn.FAILURE
+        self.writer = BagWriter(
+            Path(path), flush_interval_s=self.params["flush_interval_s"], compression=self.params["compression"],
+        )
         wanted = [t for t in self.params["topics"] if t] or list(GRAPH_TOPICS)
         for topic in wanted:
             if topic not in GRAPH_TOPICS:
@@ -102,7 +87,6 @@ class Recorder(LifecycleNode):
                 lambda data, info, t=full: self._on_message(t, data, info), _QOS[qos_kind], raw=True,
             ))
         self.get_logger().info(f"recording {len(wanted)} topics to {path}")
-        return TransitionCallbackReturn.SUCCESS
 
     def _on_message(self, topic: str, data: bytes, info: dict[str, Any]) -> None:
         writer = self.writer
@@ -131,15 +115,9 @@ class Recorder(LifecycleNode):
         lost = {t: c["lost"] for t, c in writer.counts().items() if c["lost"]}
         self.get_logger().info(f"bag {writer.path} closed: {json.dumps(writer.counts())}; lost: {lost or 'none'}")
 
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+    def teardown(self) -> None:
         """Finalize the bag."""
         self.close()
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Finalize the bag."""
-        self.close()
-        return TransitionCallbackReturn.SUCCESS
 
 
 def main(args: list[str] | None = None) -> int:

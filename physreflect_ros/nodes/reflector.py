@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 from physreflect_msgs.msg import AbstractState, ActionSegment, EpisodeStatus, Guidance, StepReport, Transition
-from rclpy.node import Node
 
 from physreflect_ros.core.guidance import lookup, token_id
 from physreflect_ros.graph.records import transition_record
@@ -23,10 +22,10 @@ from physreflect_ros.msgconv import as_array, to_rclpy
 from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
+    ManagedNode,
     RejectLog,
     Topics,
     advertise,
-    declare_parameters,
     run_node,
     stamp_now,
     subscribe,
@@ -37,12 +36,14 @@ PARAMS = DECISION_PARAMS
 MAX_BUFFERED = 200  # per message kind: steps of a stalled graph cannot grow memory without bound
 
 
-class ReflectorNode(Node):
+class ReflectorNode(ManagedNode):
     """Discrepancy detection, guidance and the per-step Transition."""
 
     def __init__(self, node_name: str = "reflector") -> None:
-        super().__init__(node_name)
-        self.params = declare_parameters(self, PARAMS)
+        super().__init__(node_name, PARAMS)
+
+    def setup(self) -> None:
+        """Load the checkpoint the variant needs (torch), then create publishers and subscriptions."""
         self.controller = build_controller(self.params)
         self.spec = self.controller.spec
         self.episode_id: int | None = None
