@@ -220,6 +220,12 @@ class Phase1Config:
     policy_hidden: tuple[int, ...] = (256, 256)
     n_components: int = 5
     text_dim: int = 64
+    # where stage (a) draws the policy's L_policy batches: "mix" (D_mix, like F/G) or "hq" (the training
+    # split of D_hq: the policy imitates the expert only, F/G still see the whole D_mix)
+    policy_data: str = "mix"
+    # StateSpec field names hidden from the policy (PolicyConfig.ignored_inputs), e.g. the tcp velocity
+    # and the last gripper command, which echo the previous action
+    policy_ignored_fields: tuple[str, ...] = ()
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
     # per-dim divisor of the discrepancy before tau_delta's norms: "delta_std" (the training data's
@@ -231,7 +237,7 @@ class Phase1Config:
     action_high: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 
     def __post_init__(self) -> None:
-        for name in ("hidden", "policy_hidden", "action_low", "action_high"):
+        for name in ("hidden", "policy_hidden", "action_low", "action_high", "policy_ignored_fields"):
             setattr(self, name, tuple(getattr(self, name)))
         if self.energy_weights is not None:
             self.energy_weights = tuple(float(w) for w in self.energy_weights)
@@ -266,6 +272,9 @@ class Phase1Config:
             if not 0 < v <= 1:
                 msg = f"Phase1Config.{name} must be in (0, 1], got {v}"
                 raise ConfigError(msg)
+        if self.policy_data not in ("mix", "hq"):
+            msg = f"Phase1Config.policy_data must be 'mix' or 'hq', got {self.policy_data!r}"
+            raise ConfigError(msg)
         if self.tau_delta_scale not in ("delta_std", "none"):
             msg = f"Phase1Config.tau_delta_scale must be 'delta_std' or 'none', got {self.tau_delta_scale!r}"
             raise ConfigError(msg)
@@ -396,6 +405,18 @@ def train_phase1(
         msg = f"D_mix has no {config.horizon}-step segments (episodes shorter than the horizon?)"
         raise DatasetError(msg)
 
+    names = list(spec.field_names)
+    unknown = [f for f in config.policy_ignored_fields if f not in names]
+    if unknown:
+        msg = f"policy_ignored_fields {unknown} are not StateSpec fields"
+        raise ConfigError(msg)
+    ignored = tuple(names.index(f) for f in config.policy_ignored_fields)
+    pol_data = hq_train if config.policy_data == "hq" else d_mix
+    pol_starts = pol_data.segment_starts(config.horizon)
+    if pol_starts.size == 0:
+        msg = f"the policy's data ({config.policy_data}) has no {config.horizon}-step segments"
+        raise DatasetError(msg)
+
     a_dim = d_mix.action_dim
     stats = NormStats.fit(d_mix.states, d_mix.actions, d_mix.next_states, gripper_index=6 if a_dim == 7 else None)
     mcfg = ModelConfig(spec.dim, a_dim, config.hidden)
@@ -408,6 +429,7 @@ def train_phase1(
         config.text_dim,
         action_low=config.action_low,
         action_high=config.action_high,
+        ignored_inputs=ignored,
     )
     torch.manual_seed(config.seed)
     policy = BuiltinPolicy(pcfg, stats)
@@ -503,9 +525,10 @@ def train_phase1(
                     loss = config.lambda_dyn * terms["dyn"] if stage == "joint" else terms["dyn"]
                     loss = loss + config.lambda_inv * terms["inv"] + config.lambda_cyc * terms["cyc"]
                 if stage != "refine":
-                    seg_rows = starts[rng.integers(0, starts.size, size=bs)]
-                    s0, segs, iid = data.segments(config.horizon, seg_rows)
-                    instr = data.instruction_strings(iid)
+                    pdata, pstarts = (pol_data, pol_starts) if stage == "joint" else (data, starts)
+                    seg_rows = pstarts[rng.integers(0, pstarts.size, size=bs)]
+                    s0, segs, iid = pdata.segments(config.horizon, seg_rows)
+                    instr = pdata.instruction_strings(iid)
                     st0 = to_t(s0)
                     terms["policy"] = policy.nll(st0, instr, to_t(segs)).mean() / (config.horizon * a_dim)
                     if stage == "joint":

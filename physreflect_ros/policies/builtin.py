@@ -54,9 +54,17 @@ class PolicyConfig:
     default_k: int = 16
     action_low: tuple[float, ...] = (-1.0, -1.0, -1.0, -1.0, -1.0, -1.0, 0.0)
     action_high: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    # state indices the policy does not see (their normalized value is zeroed). Used to hide features
+    # that echo the previous action (tcp velocity, last gripper command): a behaviour-cloned policy
+    # that sees them learns to copy its last action ("copycat") instead of reacting to the scene.
+    ignored_inputs: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         self.hidden = tuple(int(h) for h in self.hidden)
+        self.ignored_inputs = tuple(int(i) for i in self.ignored_inputs)
+        if any(not 0 <= i < self.state_dim for i in self.ignored_inputs):
+            msg = f"PolicyConfig.ignored_inputs must be in [0, {self.state_dim}), got {self.ignored_inputs}"
+            raise PolicyConfigError(msg)
         self.action_low = tuple(float(x) for x in self.action_low)
         self.action_high = tuple(float(x) for x in self.action_high)
         for name in ("state_dim", "action_dim", "horizon", "n_components", "text_dim", "n_buckets", "default_k"):
@@ -83,7 +91,7 @@ class PolicyConfig:
     def to_dict(self) -> dict[str, object]:
         """Plain-data form (lists instead of tuples)."""
         d = asdict(self)
-        for k in ("hidden", "action_low", "action_high"):
+        for k in ("hidden", "action_low", "action_high", "ignored_inputs"):
             d[k] = list(d[k])
         return d
 
@@ -98,6 +106,7 @@ class BuiltinPolicy(nn.Module):
 
     s_mean: torch.Tensor
     s_std: torch.Tensor
+    in_mask: torch.Tensor
     a_mean: torch.Tensor
     a_std: torch.Tensor
 
@@ -115,6 +124,9 @@ class BuiltinPolicy(nn.Module):
         self.register_buffer("s_std", torch.ones(c.state_dim))
         self.register_buffer("a_mean", torch.zeros(c.action_dim))
         self.register_buffer("a_std", torch.ones(c.action_dim))
+        mask = torch.ones(c.state_dim)
+        mask[list(c.ignored_inputs)] = 0.0
+        self.register_buffer("in_mask", mask, persistent=False)  # rebuilt from the config on load
         if stats is not None:
             self.set_normalization(stats)
         self.encoder = HashedTextEncoder(c.text_dim, c.n_buckets)
@@ -174,7 +186,7 @@ class BuiltinPolicy(nn.Module):
                 f"{tuple(states.shape)} and {len(instructions)}"
             )
             raise PolicyInputError(msg)
-        x = torch.cat(((states - self.s_mean) / self.s_std, self.encoder(instructions)), dim=-1)
+        x = torch.cat(((states - self.s_mean) / self.s_std * self.in_mask, self.encoder(instructions)), dim=-1)
         out = self.head(tF.silu(self.trunk(x)))
         m = self.config.n_components
         logits = out[:, :m]
