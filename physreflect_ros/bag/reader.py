@@ -119,7 +119,7 @@ def _stream_file(mcap_path: Path, wanted: set[str] | None, rep: ReadReport) -> I
                 what = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
                 if rep.bytes_read == size:
                     what = "the file ends without a footer (the recording was not closed, e.g. killed)"
-                elif type(exc).__name__ == "EndOfFile":
+                elif isinstance(exc, struct.error | EOFError) or type(exc).__name__ == "EndOfFile":
                     what = (f"truncated: the last {size - rep.bytes_read} bytes are an incomplete record "
                             "(the recording was cut off or killed mid-write)")
                 rep.error = f"{mcap_path.name}: stopped at byte {rep.bytes_read} of {size}: {what}"

@@ -137,3 +137,21 @@ def test_tokenizer_and_encoder() -> None:
     assert e.shape == (3, 16)
     torch.testing.assert_close(e[0, :8], e[1, :8])
     assert torch.all(e[0, 8:] == 0) and not torch.all(e[1, 8:] == 0)
+
+
+def test_ignored_inputs_hide_state_dims() -> None:
+    torch.manual_seed(0)
+    cfg = PolicyConfig(5, horizon=H, n_components=2, hidden=(16,), text_dim=8, ignored_inputs=(1, 3))
+    pol = BuiltinPolicy(cfg)
+    s = torch.zeros(2, 5)
+    s[1, 1] = 5.0
+    s[1, 3] = -2.0
+    lp, mu, sd = pol.distribution(s, ["go", "go"])
+    torch.testing.assert_close(mu[0], mu[1])
+    torch.testing.assert_close(lp[0], lp[1])
+    s[1, 0] = 1.0
+    assert not torch.allclose(pol.distribution(s, ["go", "go"])[1][0], pol.distribution(s, ["go", "go"])[1][1])
+    assert PolicyConfig.from_dict(cfg.to_dict()).ignored_inputs == (1, 3)
+    assert "in_mask" not in pol.state_dict()  # rebuilt from the config, older checkpoints still load
+    with pytest.raises(PolicyConfigError):
+        PolicyConfig(5, ignored_inputs=(5,))
