@@ -208,6 +208,9 @@ class Phase1Config:
     epochs_joint: int = 3
     epochs_refine: int = 2
     epochs_align: int = 1
+    # learning rate of stage (c); None = lr. Alignment fine-tunes an already fitted policy, and at the
+    # full lr its small batches undo much of stage (a)'s fit (held-out NLL rises)
+    align_lr: float | None = None
     max_steps_per_epoch: int = 0  # 0 = one full pass over the transitions
     align_steps_per_epoch: int = 100
     align_batch_size: int = 32
@@ -259,6 +262,9 @@ class Phase1Config:
             if int(v) != v or v < 0:
                 msg = f"Phase1Config.{name} must be an integer >= 0, got {v!r}"
                 raise ConfigError(msg)
+        if self.align_lr is not None and not (self.align_lr > 0 and math.isfinite(self.align_lr)):
+            msg = f"Phase1Config.align_lr must be > 0 or null, got {self.align_lr}"
+            raise ConfigError(msg)
         if not (self.lr > 0 and math.isfinite(self.lr)):
             msg = f"Phase1Config.lr must be > 0, got {self.lr}"
             raise ConfigError(msg)
@@ -493,7 +499,8 @@ def train_phase1(
             mod.train(trainable)
             for p in mod.parameters():
                 p.requires_grad_(trainable)
-        optim = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay)
+        lr = config.align_lr if stage == "align" and config.align_lr is not None else config.lr
+        optim = torch.optim.Adam(params, lr=lr, weight_decay=config.weight_decay)
         if optim_state is not None and done[stage] > 0:
             optim.load_state_dict(optim_state)
         optim_state = None

@@ -1,4 +1,4 @@
-"""Parameters shared by the nodes that run a piece of the decision step (sampler, scorer, reflector).
+"""What the nodes that run a piece of the decision step share (sampler, scorer, reflector).
 
 They must agree on the variant, K, H and the rest, so they declare one list (defaults match
 params/*.yaml and core.controller.ExecutionConfig) and build the same Controller from it.
@@ -9,7 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from physreflect_ros.nodes.common import Param
+from physreflect_msgs.msg import EpisodeStatus
+
+from physreflect_ros.nodes.common import LATCHED_QOS, ManagedNode, Param, RejectLog, Topics, subscribe
 
 VARIANTS = ("base", "no_reflection", "no_feasibility", "no_cycle_training", "full")
 
@@ -43,3 +45,24 @@ def build_controller(params: dict[str, Any]) -> Any:
     from physreflect_ros.graph.factory import load_controller
 
     return load_controller(Path(params["models_dir"]), execution_config(params))
+
+
+class DecisionNode(ManagedNode):
+    """Shared part of policy_sampler, feasibility_scorer and reflector: the Controller, the
+    current episode (from EpisodeStatus START) and the reject counter."""
+
+    def setup(self) -> None:
+        """Load the checkpoint the variant needs (torch) and follow the episode status."""
+        self.controller = build_controller(self.params)
+        self.spec = self.controller.spec
+        self.episode_id: int | None = None
+        self.rejects = RejectLog(self)
+        subscribe(self, EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
+
+    def _on_status(self, msg: EpisodeStatus) -> None:
+        if msg.event == EpisodeStatus.EVENT_START and msg.episode_id != self.episode_id:
+            self.episode_id = int(msg.episode_id)
+            self.start_episode(msg)
+
+    def start_episode(self, msg: EpisodeStatus) -> None:
+        """A new episode started (msg: its EpisodeStatus START)."""

@@ -17,18 +17,15 @@ from physreflect_msgs.msg import ActionSegment, CandidateSet, EnergyReport, Epis
 
 from physreflect_ros.msgconv import as_array
 from physreflect_ros.nodes.common import (
-    LATCHED_QOS,
     RELIABLE_QOS,
-    ManagedNode,
     Param,
-    RejectLog,
     Topics,
     advertise,
     run_node,
     stamp_now,
     subscribe,
 )
-from physreflect_ros.nodes.decision_params import DECISION_PARAMS, build_controller
+from physreflect_ros.nodes.decision_params import DECISION_PARAMS, DecisionNode
 
 PARAMS = (
     *DECISION_PARAMS,
@@ -36,35 +33,30 @@ PARAMS = (
 )
 
 
-class FeasibilityScorerNode(ManagedNode):
+class FeasibilityScorerNode(DecisionNode):
     """Scores candidates and selects the segment to execute."""
 
     def __init__(self, node_name: str = "feasibility_scorer") -> None:
         super().__init__(node_name, PARAMS)
 
     def setup(self) -> None:
-        """Load the checkpoint the variant needs (torch), then create publishers and subscriptions."""
-        self.controller = build_controller(self.params)
-        self.spec = self.controller.spec
-        self.episode_id: int | None = None
+        """Load the models (DecisionNode.setup), then create publishers and subscriptions."""
+        super().setup()
         self.selector = None
         self.key: tuple[int, int] | None = None  # (episode, step) of the open selection
         self.decided: set[tuple[int, int]] = set()
-        self.rejects = RejectLog(self)
         self.pub_energy = advertise(self, EnergyReport, Topics.ENERGY, RELIABLE_QOS)
         self.pub_action = advertise(self, ActionSegment, Topics.ACTION, RELIABLE_QOS)
         self.pub_resample = advertise(self, ResampleRequest, Topics.RESAMPLE, RELIABLE_QOS)
         subscribe(self, CandidateSet, Topics.CANDIDATES, self._on_candidates, RELIABLE_QOS)
-        subscribe(self, EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
 
     def _reject(self, why: str) -> None:
         self.rejects("candidate set", why)
 
-    def _on_status(self, msg: EpisodeStatus) -> None:
-        if msg.event == EpisodeStatus.EVENT_START and msg.episode_id != self.episode_id:
-            self.episode_id = msg.episode_id
-            self.selector, self.key = None, None
-            self.decided = set()
+    def start_episode(self, msg: EpisodeStatus) -> None:
+        """Forget the previous episode's selections."""
+        self.selector, self.key = None, None
+        self.decided = set()
 
     def _on_candidates(self, msg: CandidateSet) -> None:
         t0 = time.perf_counter()

@@ -16,39 +16,32 @@ from physreflect_msgs.msg import AbstractState, CandidateSet, EpisodeStatus, Res
 
 from physreflect_ros.msgconv import as_array
 from physreflect_ros.nodes.common import (
-    LATCHED_QOS,
     RELIABLE_QOS,
-    ManagedNode,
     Param,
-    RejectLog,
     Topics,
     advertise,
     run_node,
     stamp_now,
     subscribe,
 )
-from physreflect_ros.nodes.decision_params import DECISION_PARAMS, build_controller
+from physreflect_ros.nodes.decision_params import DECISION_PARAMS, DecisionNode
 
 PARAMS = (*DECISION_PARAMS, Param("policy_backend", "builtin", "policy backend", choices=("builtin",)))
 
 
-class PolicySampler(ManagedNode):
+class PolicySampler(DecisionNode):
     """Candidate sampling for the current episode."""
 
     def __init__(self, node_name: str = "policy_sampler") -> None:
         super().__init__(node_name, PARAMS)
 
     def setup(self) -> None:
-        """Load the checkpoint the variant needs (torch), then create publishers and subscriptions."""
-        self.controller = build_controller(self.params)
-        self.spec = self.controller.spec
-        self.episode_id: int | None = None
+        """Load the models (DecisionNode.setup), then create publishers and subscriptions."""
+        super().setup()
         self.states: dict[tuple[int, int], np.ndarray] = {}  # (episode, step) -> s_t
         self.next_step = 0
         self.sampled: set[tuple[int, int]] = set()
-        self.rejects = RejectLog(self)
         self.pub = advertise(self, CandidateSet, Topics.CANDIDATES, RELIABLE_QOS)
-        subscribe(self, EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
         subscribe(self, AbstractState, Topics.STATE, self._on_state, RELIABLE_QOS)
         subscribe(self, Transition, Topics.TRANSITION, self._on_transition, RELIABLE_QOS)
         subscribe(self, ResampleRequest, Topics.RESAMPLE, self._on_resample, RELIABLE_QOS)
@@ -56,10 +49,8 @@ class PolicySampler(ManagedNode):
     def _reject(self, what: str, why: str) -> None:
         self.rejects(what, why)
 
-    def _on_status(self, msg: EpisodeStatus) -> None:
-        if msg.event != EpisodeStatus.EVENT_START or msg.episode_id == self.episode_id:
-            return
-        self.episode_id = msg.episode_id
+    def start_episode(self, msg: EpisodeStatus) -> None:
+        """Reset the policy and the guidance; keep states of this episode that came early."""
         self.controller.start_episode(msg.seed, msg.instruction)
         # a state of this episode may have arrived before its START; states of others are stale
         self.states = {k: v for k, v in self.states.items() if k[0] == msg.episode_id}

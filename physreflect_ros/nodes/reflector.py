@@ -20,57 +20,50 @@ from physreflect_ros.core.guidance import lookup, token_id
 from physreflect_ros.graph.records import transition_record
 from physreflect_ros.msgconv import as_array, to_rclpy
 from physreflect_ros.nodes.common import (
-    LATCHED_QOS,
     RELIABLE_QOS,
-    ManagedNode,
-    RejectLog,
     Topics,
     advertise,
     run_node,
     stamp_now,
     subscribe,
 )
-from physreflect_ros.nodes.decision_params import DECISION_PARAMS, build_controller
+from physreflect_ros.nodes.decision_params import DECISION_PARAMS, DecisionNode
 
 PARAMS = DECISION_PARAMS
 MAX_BUFFERED = 200  # per message kind: steps of a stalled graph cannot grow memory without bound
 
 
-class ReflectorNode(ManagedNode):
+class ReflectorNode(DecisionNode):
     """Discrepancy detection, guidance and the per-step Transition."""
 
     def __init__(self, node_name: str = "reflector") -> None:
         super().__init__(node_name, PARAMS)
 
     def setup(self) -> None:
-        """Load the checkpoint the variant needs (torch), then create publishers and subscriptions."""
-        self.controller = build_controller(self.params)
-        self.spec = self.controller.spec
-        self.episode_id: int | None = None
+        """Load the models (DecisionNode.setup), then create publishers and subscriptions."""
+        super().setup()
         self.task = ""
         # every well-formed ActionSegment seen per step: the StepReport tells which one the driver ran
         self.segments: dict[tuple[int, int], list[ActionSegment]] = {}
         self.reports: dict[tuple[int, int], StepReport] = {}
         self.states: dict[tuple[int, int], np.ndarray] = {}
         self.done_steps: set[tuple[int, int]] = set()
-        self.rejects = RejectLog(self)
         self.pub_guidance = advertise(self, Guidance, Topics.GUIDANCE, RELIABLE_QOS)
         self.pub_transition = advertise(self, Transition, Topics.TRANSITION, RELIABLE_QOS)
         subscribe(self, ActionSegment, Topics.ACTION, self._on_segment, RELIABLE_QOS)
         subscribe(self, StepReport, Topics.STEP_REPORT, self._on_report, RELIABLE_QOS)
         subscribe(self, AbstractState, Topics.STATE, self._on_state, RELIABLE_QOS)
-        subscribe(self, EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
 
     def _reject(self, what: str, why: str) -> None:
         self.rejects(what, why)
 
-    def _on_status(self, msg: EpisodeStatus) -> None:
-        if msg.event == EpisodeStatus.EVENT_START and msg.episode_id != self.episode_id:
-            self.episode_id, self.task = msg.episode_id, msg.task
-            keep = msg.episode_id
-            self.segments = {k: v for k, v in self.segments.items() if k[0] == keep}
-            self.reports = {k: v for k, v in self.reports.items() if k[0] == keep}
-            self.states = {k: v for k, v in self.states.items() if k[0] == keep}
+    def start_episode(self, msg: EpisodeStatus) -> None:
+        """Drop what was buffered for other episodes."""
+        self.task = msg.task
+        keep = msg.episode_id
+        self.segments = {k: v for k, v in self.segments.items() if k[0] == keep}
+        self.reports = {k: v for k, v in self.reports.items() if k[0] == keep}
+        self.states = {k: v for k, v in self.states.items() if k[0] == keep}
 
     @staticmethod
     def _bounded(store: dict[Any, Any]) -> None:
