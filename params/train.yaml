@@ -11,6 +11,7 @@ phase1:
   epochs_joint: 20            # (a) policy + F + G on D_mix
   epochs_refine: 10           # (b) F + G on D_hq
   epochs_align: 2             # (c) policy under lambda_feas * E[E_feas], F/G frozen
+  align_lr: 0.0001             # (c) fine-tunes: at lr 1e-3 the 32-sample batches undid stage (a)'s fit
   align_steps_per_epoch: 100
   align_batch_size: 32
   align_samples_per_component: 2
@@ -22,6 +23,10 @@ phase1:
   policy_hidden: [256, 256]
   n_components: 5
   text_dim: 64
+  policy_data: hq             # (a) L_policy batches from the D_hq training split (expert only); F/G on D_mix
+  # hidden from the policy: they echo the previous action, and a cloned policy that sees them copies
+  # its last action (tcp velocity ~ last delta; last gripper command) instead of reacting to the scene
+  policy_ignored_fields: [ee_vel.x, ee_vel.y, ee_vel.z, gripper.command]
   tau_e_quantile: 0.95        # tau_E = 95% quantile of held-out executed expert segment energies
   tau_delta_quantile: 0.95    # tau_delta = 95% quantile of held-out one-step discrepancy norms
   tau_delta_scale: delta_std  # discrepancies divided per dim by the state-delta std (normalized units)

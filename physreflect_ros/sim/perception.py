@@ -17,6 +17,7 @@ serve every task; unused object slots are zeros with presence flag 0. Fields (ba
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -103,10 +104,14 @@ class Obs:
 
 
 def task_from_instruction(instruction: str) -> str | None:
-    """Task named by an instruction (keyword match), None when none matches."""
-    text = instruction.lower()
+    """Task named by an instruction (whole-word keyword match), None when none matches.
+
+    Whole words: a substring match read "slide" as "lid" and labelled shelf_insert instructions
+    as lid_open. Guidance appended to an instruction ("[token] text") never names a task keyword.
+    """
+    words = set(re.findall(r"[a-z]+", instruction.lower()))
     for word, task in TASK_KEYWORDS:
-        if word in text:
+        if word in words:
             return task
     return None
 

@@ -161,3 +161,20 @@ def test_dataset_segments_and_validation(tmp_path: Path) -> None:
     np.testing.assert_array_equal(back.states, ds.states)
     with pytest.raises(DatasetError, match="actions must be"):
         TransitionDataset(np.zeros((3, 2)), np.zeros((2, 7)), np.zeros((3, 2)), [0, 0, 0], [0, 1, 2])
+
+
+def test_policy_on_hq_with_ignored_fields(toy_data, tmp_path: Path) -> None:
+    mix, hq = toy_data
+    spec = toy_state_spec()
+    field = spec.field_names[1]
+    cfg = small_config(
+        epochs_joint=1, epochs_refine=0, epochs_align=0, max_steps_per_epoch=3, policy_data="hq",
+        policy_ignored_fields=[field],
+    )
+    res = train_phase1(cfg, mix, hq, spec, tmp_path, progress=False)
+    assert res.policy.config.ignored_inputs == (1,)
+    assert load_checkpoint(tmp_path / "checkpoint.pt", spec).build_policy().config.ignored_inputs == (1,)
+    with pytest.raises(ConfigError, match="policy_data"):
+        small_config(policy_data="expert")
+    with pytest.raises(ConfigError, match="not StateSpec fields"):
+        train_phase1(small_config(policy_ignored_fields=["nope"]), mix, hq, spec, None, progress=False)

@@ -146,7 +146,7 @@ def test_ignored_inputs_hide_state_dims() -> None:
     s = torch.zeros(2, 5)
     s[1, 1] = 5.0
     s[1, 3] = -2.0
-    lp, mu, sd = pol.distribution(s, ["go", "go"])
+    lp, mu, _sd = pol.distribution(s, ["go", "go"])
     torch.testing.assert_close(mu[0], mu[1])
     torch.testing.assert_close(lp[0], lp[1])
     s[1, 0] = 1.0
