@@ -89,8 +89,9 @@ class PerceptionState(Node):
         out.task, out.instruction = m.task, m.instruction
         out.stage_index, out.stage_name = int(m.stage), ""
         out.state = as_array(s, "float32")
-        out.field_names, out.block_names = self._names, self._blocks
-        out.block_starts, out.block_stops = self._starts, self._stops
+        if out.step_id == 0:  # the layout once per episode; the digest in every message
+            out.field_names, out.block_names = self._names, self._blocks
+            out.block_starts, out.block_stops = self._starts, self._stops
         out.layout_digest = STATE_SPEC.digest
         self.pub.publish(out)
 
