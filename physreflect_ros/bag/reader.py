@@ -88,21 +88,29 @@ def is_finalized(path: str | Path) -> bool:
 
 
 def iter_messages(
-    path: str | Path, topics: Iterable[str] | None = None, report: ReadReport | None = None
+    path: str | Path, topics: Iterable[str] | None = None, report: ReadReport | None = None,
+    typenames: Iterable[str] | None = None,
 ) -> Iterator[BagMessage]:
-    """Yield every readable message of a bag in file order; damage ends the stream and fills `report`."""
+    """Yield every readable message of a bag in file order; damage ends the stream and fills `report`.
+
+    `topics` and `typenames` filter (a message passes when it matches both given filters): by type
+    finds our Transition topic in any bag, whatever namespace it was recorded under.
+    """
     wanted = None if topics is None else set(topics)
+    types = None if typenames is None else set(typenames)
     rep = report if report is not None else ReadReport(Path(path))
     rep.path = Path(path)
     rep.finalized = Path(path).is_dir() and is_finalized(path)
     for mcap_path in mcap_files(path):
         rep.bytes_total += mcap_path.stat().st_size
-        yield from _stream_file(mcap_path, wanted, rep)
+        yield from _stream_file(mcap_path, wanted, rep, types)
         if rep.error is not None:
             return
 
 
-def _stream_file(mcap_path: Path, wanted: set[str] | None, rep: ReadReport) -> Iterator[BagMessage]:
+def _stream_file(
+    mcap_path: Path, wanted: set[str] | None, rep: ReadReport, types: set[str] | None = None
+) -> Iterator[BagMessage]:
     schemas: dict[int, Schema] = {}
     channels: dict[int, tuple[str, str]] = {}
     with mcap_path.open("rb") as f:
@@ -134,7 +142,7 @@ def _stream_file(mcap_path: Path, wanted: set[str] | None, rep: ReadReport) -> I
                 if not topic:
                     rep.error = f"{mcap_path.name}: message on unknown channel {record.channel_id}"
                     return
-                if wanted is None or topic in wanted:
+                if (wanted is None or topic in wanted) and (types is None or typename in types):
                     rep.messages += 1
                     rep.per_topic[topic] = rep.per_topic.get(topic, 0) + 1
                     yield BagMessage(topic, typename, record.log_time, bytes(record.data), record.sequence)

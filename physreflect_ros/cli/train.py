@@ -77,6 +77,8 @@ def register(subparsers: Any) -> None:
     ro.add_argument("--seed", type=int, default=1000, help="base seed (default 1000)")
     ro.add_argument("--k", type=int, default=None, help="candidates per attempt (default ExecutionConfig)")
     ro.add_argument("--temperature", type=float, default=None, help="sampling temperature (default ExecutionConfig)")
+    ro.add_argument("--execute-steps", type=int, default=None,
+                    help="actions executed per decision (default ExecutionConfig)")
     ro.add_argument("--disturbances", default="none", help="none (default), mild, strong")
     ro.add_argument("--json", action="store_true", help="print one JSON object")
     ro.add_argument("--no-progress", action="store_true", help="disable the progress bar")
@@ -220,6 +222,8 @@ def _rollout(args: argparse.Namespace) -> int:
         kw["k"] = args.k
     if args.temperature is not None:
         kw["temperature"] = args.temperature
+    if args.execute_steps is not None:
+        kw["execute_steps"] = args.execute_steps
     try:
         cfg = ExecutionConfig(**kw)
         ctrl = load_controller(args.model_dir, cfg)
@@ -227,19 +231,21 @@ def _rollout(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     out: dict[str, Any] = {"variant": args.variant, "seed": args.seed, "episodes": args.episodes,
-                           "temperature": cfg.temperature, "k": cfg.k, "tasks": {}}
+                           "temperature": cfg.temperature, "k": cfg.k, "execute_steps": cfg.execute_steps,
+                           "tasks": {}}
     bar = tqdm(total=len(tasks) * args.episodes, desc=f"rollout {args.variant}", disable=args.no_progress,
                dynamic_ncols=True)
     for task in tasks:
-        ok, steps = 0, 0
+        ok, steps, stages = 0, 0, 0
         for e in range(args.episodes):
             res = run_episode(task, episode_seed(args.seed, task, e, "eval"), source="policy", controller=ctrl,
                               disturbances=args.disturbances, episode_id=e, record_sim_state=False)
             ok += int(res.success)
             steps += res.steps
+            stages += sum(bool(x) for x in res.stages_done)
             bar.update(1)
         out["tasks"][task] = {"success": ok, "episodes": args.episodes, "success_rate": ok / args.episodes,
-                              "mean_steps": steps / args.episodes}
+                              "mean_steps": steps / args.episodes, "mean_stages_done": stages / args.episodes}
     bar.close()
     total = sum(v["success"] for v in out["tasks"].values())
     out["success_rate"] = total / (len(tasks) * args.episodes)
@@ -248,8 +254,9 @@ def _rollout(args: argparse.Namespace) -> int:
         return 0
     for task, v in out["tasks"].items():
         print(f"{task:14s} {v['success']:3d}/{v['episodes']} ({100 * v['success_rate']:.0f}%)  "
-              f"mean steps {v['mean_steps']:.0f}")
-    print(f"{'all':14s} {100 * out['success_rate']:.0f}%  (variant {args.variant}, T={cfg.temperature}, K={cfg.k})")
+              f"mean steps {v['mean_steps']:.0f}  mean stages done {v['mean_stages_done']:.2f}")
+    print(f"{'all':14s} {100 * out['success_rate']:.0f}%  (variant {args.variant}, T={cfg.temperature}, K={cfg.k}, "
+          f"execute_steps={cfg.execute_steps})")
     return 0
 
 

@@ -211,6 +211,9 @@ class Phase1Config:
     # learning rate of stage (c); None = lr. Alignment fine-tunes an already fitted policy, and at the
     # full lr its small batches undo much of stage (a)'s fit (held-out NLL rises)
     align_lr: float | None = None
+    # per-step learning-rate schedule of stages (a) and (b): "none" (constant lr) or "cosine" (lr * 0.5 *
+    # (1 + cos(pi * t / T)) over the stage's T steps; a function of the step index, so resuming is exact)
+    lr_decay: str = "none"
     max_steps_per_epoch: int = 0  # 0 = one full pass over the transitions
     align_steps_per_epoch: int = 100
     align_batch_size: int = 32
@@ -280,6 +283,9 @@ class Phase1Config:
                 raise ConfigError(msg)
         if self.policy_data not in ("mix", "hq"):
             msg = f"Phase1Config.policy_data must be 'mix' or 'hq', got {self.policy_data!r}"
+            raise ConfigError(msg)
+        if self.lr_decay not in ("none", "cosine"):
+            msg = f"Phase1Config.lr_decay must be 'none' or 'cosine', got {self.lr_decay!r}"
             raise ConfigError(msg)
         if self.tau_delta_scale not in ("delta_std", "none"):
             msg = f"Phase1Config.tau_delta_scale must be 'delta_std' or 'none', got {self.tau_delta_scale!r}"
@@ -524,6 +530,10 @@ def train_phase1(
             bar = _Progress(n_steps, f"{stage} {epoch + 1}/{epochs[stage]}", progress)
             t0 = time.perf_counter()
             for step in range(n_steps):
+                if config.lr_decay == "cosine" and stage != "align":
+                    frac = (epoch * n_steps + step) / max(1, epochs[stage] * n_steps)
+                    for group in optim.param_groups:
+                        group["lr"] = lr * 0.5 * (1.0 + math.cos(math.pi * frac))
                 terms: dict[str, torch.Tensor] = {}
                 if stage != "align":
                     rows = perm[(step * bs) % len(data) :][:bs]

@@ -178,3 +178,24 @@ def test_policy_on_hq_with_ignored_fields(toy_data, tmp_path: Path) -> None:
         small_config(policy_data="expert")
     with pytest.raises(ConfigError, match="not StateSpec fields"):
         train_phase1(small_config(policy_ignored_fields=["nope"]), mix, hq, spec, None, progress=False)
+
+
+def test_cosine_lr_decay_runs_and_is_deterministic(toy_data, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="lr_decay"):
+        Phase1Config(lr_decay="step")
+    mix, hq = toy_data
+    spec = toy_state_spec()
+    cfg = small_config(epochs_joint=2, epochs_refine=1, epochs_align=0, max_steps_per_epoch=4, lr_decay="cosine")
+    ref = train_phase1(cfg, mix, hq, spec, tmp_path / "ref", progress=False)
+    const = train_phase1(
+        small_config(epochs_joint=2, epochs_refine=1, epochs_align=0, max_steps_per_epoch=4),
+        mix, hq, spec, tmp_path / "const", progress=False,
+    )
+    # the first step runs at the full lr either way; later ones differ
+    assert ref.metrics["history"][0]["total"] != pytest.approx(const.metrics["history"][0]["total"], rel=1e-9)
+    # deterministic: the lr is a function of the step index only
+    again = train_phase1(cfg, mix, hq, spec, tmp_path / "again", progress=False)
+    def strip(hist: list[dict[str, object]]) -> list[dict[str, object]]:
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in hist]
+
+    assert strip(again.metrics["history"]) == strip(ref.metrics["history"])
