@@ -7,7 +7,7 @@ penetration, slip, task misalignment) and applies documented rules, in this orde
   max_seat_force / seat_force > 120 N, or non-pad contact force > 60 N                         -> reduce_force
   max_penetration > 4 mm                                                                        -> adjust_height
   clutter_max_displacement > 2 cm or knocked                                                    -> slow_down
-  misalignment > 1 cm (handle, lid fin, slot, socket)                                           -> realign
+  misalignment > 1 cm while in contact (pads or body > 5 N): pushing off-axis                    -> realign
   tilt > 0.2 rad                                                                                -> modify_approach
   otherwise, the hand moved unlike predicted                                                    -> adjust_magnitude
 
@@ -91,7 +91,8 @@ class PhysicsTeacher:
             return Label("adjust_height", 0.8, "physics_teacher", f"penetration {d['max_penetration'] * 1e3:.1f} mm")
         if d.get("clutter_max_displacement", 0.0) > 0.02 or d.get("knocked", 0.0) > 0.5:
             return Label("slow_down", 0.8, "physics_teacher", "other objects were disturbed")
-        if d.get("misalignment", 0.0) > 0.01:
+        in_contact = d.get("contact_force_total", 0.0) > 5.0
+        if d.get("misalignment", 0.0) > 0.01 and in_contact:
             return Label("realign", 0.75, "physics_teacher", f"misaligned by {d['misalignment'] * 1e2:.1f} cm")
         if d.get("tilt", 0.0) > 0.2:
             return Label("modify_approach", 0.7, "physics_teacher", f"object tilted {d['tilt']:.2f} rad")

@@ -38,7 +38,8 @@ def _ctx(diag: dict[str, float], held: bool = False, image: bytes | None = None)
     ({"contact_force_total": 100.0, "pad_force": 10.0}, False, "reduce_force"),
     ({"max_penetration": 0.008}, False, "adjust_height"),
     ({"clutter_max_displacement": 0.05}, False, "slow_down"),
-    ({"misalignment": 0.03}, False, "realign"),
+    ({"misalignment": 0.03, "contact_force_total": 20.0, "pad_force": 15.0}, False, "realign"),
+    ({"misalignment": 0.03}, False, "adjust_magnitude"),  # far from the target without contact: just moving
     ({"tilt": 0.5}, False, "modify_approach"),
     ({"contact_force_total": 5.0, "pad_force": 5.0}, False, "adjust_magnitude"),
 ])
