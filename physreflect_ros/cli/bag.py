@@ -1,4 +1,4 @@
-"""`physreflect bag ...`: inspect and repair recordings."""
+"""`physreflect bag ...`: inspect, plot, export and repair recordings."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from typing import Any
 
 
 def register(subparsers: Any) -> None:
-    """Add the `bag` parser with `info` and `repair`."""
-    p = subparsers.add_parser("bag", help="inspect and repair MCAP bags", description=__doc__)
+    """Add the `bag` parser with `info`, `plot`, `export` and `repair`."""
+    p = subparsers.add_parser("bag", help="inspect, plot, export and repair MCAP bags", description=__doc__)
     sub = p.add_subparsers(dest="bag_command", metavar="SUBCOMMAND")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -20,6 +20,28 @@ def register(subparsers: Any) -> None:
     info.add_argument("path", type=Path, help="bag folder or .mcap file")
     info.add_argument("--json", action="store_true", help="print JSON")
     info.set_defaults(func=_info)
+
+    plot = sub.add_parser("plot", help="energy vs tau_E and ||delta|| vs tau_delta per step, guidance and stages",
+                          description="One column per episode (or the chosen ones): min/median energy per step "
+                                      "against tau_E, ||delta|| against tau_delta, guidance events and stage "
+                                      "changes marked.")
+    plot.add_argument("path", type=Path, help="bag folder or .mcap file")
+    plot.add_argument("--out", type=Path, required=True, help="image to write (.png, .svg, .pdf)")
+    plot.add_argument("--episode", type=int, action="append", default=None,
+                      help="episode id to plot (repeatable; default all)")
+    plot.add_argument("--linear", action="store_true", help="linear energy axis (default log)")
+    plot.add_argument("--json", action="store_true", help="print JSON")
+    plot.set_defaults(func=_plot)
+
+    exp = sub.add_parser("export", help="one topic as CSV or Parquet (one row per message, fields flattened)",
+                         description="Export one topic: log_time_ns, then every field flattened with dots; "
+                                     "sequences are list columns (Parquet) or JSON lists (CSV).")
+    exp.add_argument("path", type=Path, help="bag folder or .mcap file")
+    exp.add_argument("--topic", required=True, help="topic, e.g. /physreflect/energy")
+    exp.add_argument("--format", choices=("csv", "parquet"), default="csv", help="output format (default csv)")
+    exp.add_argument("--out", type=Path, default=None, help="output file (default <bag>_<topic>.<format>)")
+    exp.add_argument("--json", action="store_true", help="print JSON")
+    exp.set_defaults(func=_export)
 
     rep = sub.add_parser("repair", help="finalize a recording that was killed (kill -9, power loss)",
                          description="Recover every complete chunk into a finalized bag; the damaged file is "
@@ -39,8 +61,10 @@ def _info(args: argparse.Namespace) -> int:
         report = ReadReport(args.path)
         types: dict[str, str] = {}
         first, last = None, None
+        episodes = _EpisodeTally()
         for m in iter_messages(args.path, report=report):
             types.setdefault(m.topic, m.typename)
+            episodes.add(m)
             first = m.log_time if first is None else min(first, m.log_time)
             last = m.log_time if last is None else max(last, m.log_time)
         meta = read_metadata(args.path) if args.path.is_dir() else None
@@ -50,15 +74,18 @@ def _info(args: argparse.Namespace) -> int:
     counts = {}
     if meta and meta.get("custom_data") and "physreflect.topic_counts" in meta["custom_data"]:
         counts = json.loads(meta["custom_data"]["physreflect.topic_counts"])
-    out = {
+    out: dict[str, Any] = {
         "path": str(args.path),
         "finalized": finalized,
         "duration_s": 0.0 if first is None or last is None else round((last - first) / 1e9, 3),
         "messages": report.messages,
         "topics": {t: {"type": types[t], "count": n, **({"lost": counts[t].get("lost")} if t in counts else {})}
                    for t, n in sorted(report.per_topic.items())},
+        "episodes": episodes.rows(),
         "damage": report.error,
         "recoverable_messages": report.messages,
+        "recoverable_bytes": report.bytes_read if report.error else report.bytes_total,
+        "bytes": report.bytes_total,
     }
     if args.json:
         print(json.dumps(out, indent=2))
@@ -68,10 +95,91 @@ def _info(args: argparse.Namespace) -> int:
     for t, v in out["topics"].items():
         lost = f", lost {v['lost']}" if v.get("lost") is not None else ""
         print(f"  {t:40s} {v['type']:40s} {v['count']:8d}{lost}")
+    for e in out["episodes"]:
+        result = "SUCCESS" if e["success"] else (e["termination_reason"] or ("failure" if e["done"] else "not ended"))
+        print(f"  episode {e['episode_id']}: {e['task']} ({e['variant']}) seed {e['seed']}, {e['steps']} steps, "
+              f"{result}")
     if not finalized:
-        print(f"  recoverable: {report.messages} messages" + (f"; reading stopped: {report.error}" if report.error
-                                                               else ""))
+        pct = 100.0 * out["recoverable_bytes"] / out["bytes"] if out["bytes"] else 0.0
+        stopped = f"; reading stopped: {report.error}" if report.error else ""
+        print(f"  recoverable: {report.messages} messages ({pct:.0f}% of {out['bytes']} bytes){stopped}")
         print(f"  run `physreflect bag repair {args.path}` to finalize it")
+    return 0
+
+
+class _EpisodeTally:
+    """Episodes of a bag from its EpisodeStatus and Transition messages (the only ones decoded)."""
+
+    TOPICS = ("/physreflect/episode_status", "/physreflect/transition")
+
+    def __init__(self) -> None:
+        self.eps: dict[int, dict[str, Any]] = {}
+        self.store: Any = None
+
+    def add(self, m: Any) -> None:
+        if m.topic not in self.TOPICS:
+            return
+        if self.store is None:
+            from physreflect_ros.bag.typestore import typestore
+
+            self.store = typestore()
+        try:
+            msg = self.store.deserialize_cdr(m.data, m.typename)
+        except Exception:  # a bag from elsewhere with another definition: no episode rows, no crash
+            return
+        eid = int(msg.episode_id)
+        if eid == 0:
+            return
+        e = self.eps.setdefault(eid, {"episode_id": eid, "task": "", "variant": "", "seed": None, "steps": 0,
+                                      "success": False, "done": False, "termination_reason": ""})
+        e["task"] = e["task"] or str(msg.task)
+        e["variant"] = e["variant"] or str(msg.variant)
+        if m.topic == self.TOPICS[0]:
+            e["seed"] = int(msg.seed)
+            e["steps"] = max(e["steps"], int(msg.step_id))
+            if msg.done:
+                e["done"], e["success"] = True, bool(msg.success)
+                e["termination_reason"] = str(msg.termination_reason)
+        else:
+            e["steps"] = max(e["steps"], int(msg.step_id) + 1)
+            e["success"] = e["success"] or bool(msg.success)
+            e["done"] = e["done"] or bool(msg.done)
+
+    def rows(self) -> list[dict[str, Any]]:
+        return [self.eps[k] for k in sorted(self.eps)]
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from physreflect_ros.bag.errors import BagError
+    from physreflect_ros.bag.plot import plot_bag
+
+    try:
+        res = plot_bag(args.path, args.out, episodes=args.episode, log_energy=not args.linear)
+    except BagError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        eps = ", ".join(f"{e} ({v['steps']} steps, {v['guidance']} guidance)" for e, v in res["per_episode"].items())
+        print(f"wrote {res['out']}: episodes {eps}" + (f"; bag damaged: {res['damage']}" if res["damage"] else ""))
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from physreflect_ros.bag.errors import BagError
+    from physreflect_ros.bag.export import export_topic
+
+    try:
+        res = export_topic(args.path, args.topic, args.format, args.out)
+    except BagError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(f"wrote {res['out']}: {res['rows']} rows of {res['topic']}, {len(res['columns'])} columns"
+              + (f"; bag damaged: {res['damage']}" if res["damage"] else ""))
     return 0
 
 

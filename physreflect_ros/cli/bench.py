@@ -31,7 +31,8 @@ def register(subparsers: Any) -> None:
     g.add_argument("--episodes", type=int, default=3, help="episodes (default 3)")
     g.add_argument("--seed", type=int, default=100, help="base seed")
     g.add_argument("--max-steps", type=int, default=0, help="step limit per episode (0 = task default)")
-    g.add_argument("--monitor", action="store_true", help="also attach `physreflect monitor` (if installed)")
+    g.add_argument("--monitor", action="store_true",
+                   help="run the episodes again with `physreflect monitor` attached and print both rates side by side")
     g.add_argument("--json", action="store_true", help="print JSON")
     g.set_defaults(func=run_graph_bench)
 
@@ -63,6 +64,8 @@ def run_graph_bench(args: argparse.Namespace) -> int:
         "peak_rss_mb": graph["rss"],
         "cpu_s_per_node": graph["cpu"],
     }
+    if graph.get("monitor") is not None:
+        result["monitor"] = graph["monitor"]
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -72,6 +75,14 @@ def run_graph_bench(args: argparse.Namespace) -> int:
         print(f"graph is {result['graph_slowdown']}x slower than in-process (target <= 3x, >= 20 steps/s)")
         print("peak RSS per node (MiB): " + ", ".join(f"{k} {v:.0f}" for k, v in graph["rss"].items() if v))
         print("CPU s per node during the episodes: " + ", ".join(f"{k} {v}" for k, v in graph["cpu"].items()))
+        mon = graph.get("monitor")
+        if mon is not None:
+            print(f"decision rate  without monitor: {mon['without']['steps_per_s']:.1f} steps/s | "
+                  f"with monitor attached: {mon['with']['steps_per_s']:.1f} steps/s | "
+                  f"without again: {mon['without_after']['steps_per_s']:.1f} steps/s")
+            print(f"  with/without = {mon['ratio']}; the monitor saw {mon['monitor_transitions']} of "
+                  f"{mon['with']['steps']} transitions, lost {mon['monitor_lost']}, used {mon['monitor_cpu_s']} CPU s "
+                  f"during its pass")
     return 0
 
 
@@ -90,6 +101,7 @@ def _graph_run(args: argparse.Namespace, seeds: list[int]) -> dict[str, Any]:
     launcher.start()
     rss: dict[str, float | None] = {}
     cpu: dict[str, float] = {}
+    monitor: dict[str, Any] | None = None
     steps, wall = 0, 0.0
     try:
         rclpy.init(domain_id=launcher.domain_id)
@@ -107,6 +119,8 @@ def _graph_run(args: argparse.Namespace, seeds: list[int]) -> dict[str, Any]:
         cpu1 = launcher.cpu_seconds()
         cpu = {k: round((cpu1[k] or 0.0) - (cpu0[k] or 0.0), 2) for k in cpu1}
         rss = launcher.peak_rss_mb()
+        if getattr(args, "monitor", False):
+            monitor = _with_monitor(args, seeds, client, launcher, steps_without=steps, wall_without=wall)
         client.destroy_node()
     finally:
         rclpy.try_shutdown()
@@ -114,4 +128,95 @@ def _graph_run(args: argparse.Namespace, seeds: list[int]) -> dict[str, Any]:
     meta = read_metadata(bag) or {}
     counts = json.loads((meta.get("custom_data") or {}).get("physreflect.topic_counts", "{}"))
     lost = {t: c["lost"] for t, c in counts.items() if c.get("lost")}
-    return {"steps": steps, "wall_s": wall, "rss": rss, "lost": lost, "cpu": cpu}
+    return {"steps": steps, "wall_s": wall, "rss": rss, "lost": lost, "cpu": cpu, "monitor": monitor}
+
+
+def _proc_cpu_s(pid: int) -> float | None:
+    """user + system CPU seconds of a live process (Linux /proc), None when unreadable."""
+    import os
+
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _with_monitor(args: argparse.Namespace, seeds: list[int], client: Any, launcher: Any, *, steps_without: int,
+                  wall_without: float) -> dict[str, Any]:
+    """The same episodes again on the same warm graph: with `physreflect monitor --json` attached, then without.
+
+    Three passes (without, with, without again) so a warm-up trend cannot pass for the monitor's cost.
+    """
+    import contextlib
+    import signal
+    import subprocess
+    import sys
+    import threading
+
+    from physreflect_ros.rosenv import ros_env
+
+    first_id = [len(seeds)]
+
+    def one_pass() -> tuple[int, float]:
+        t0 = time.perf_counter()
+        steps = 0
+        for seed in seeds:
+            first_id[0] += 1
+            steps += client.run_episode(first_id[0], seed, task=args.task, max_steps=args.max_steps,
+                                        alive=launcher.poll).steps
+        return steps, time.perf_counter() - t0
+
+    def settle(s: float, what: str) -> None:
+        end = time.monotonic() + s
+        client.spin_until(lambda: time.monotonic() > end, 5 + s, what)
+
+    exe = Path(sys.executable).with_name("physreflect")
+    proc = subprocess.Popen([str(exe), "monitor", "--json", "--no-steps", "--domain-id", str(launcher.domain_id)],
+                            env=ros_env(launcher.domain_id), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ready = threading.Event()
+
+    def _read_err() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            if "ready:" in line:
+                ready.set()
+
+    threading.Thread(target=_read_err, daemon=True).start()
+    cpu_mon = None
+    try:
+        client.spin_until(lambda: ready.is_set() or proc.poll() is not None, 60, "the monitor to join", launcher.poll)
+        settle(1.0, "the monitor's subscriptions to match")
+        cpu0 = _proc_cpu_s(proc.pid)
+        steps_with, wall_with = one_pass()
+        settle(0.5, "the last messages")
+        cpu1 = _proc_cpu_s(proc.pid)
+        cpu_mon = None if cpu0 is None or cpu1 is None else round(cpu1 - cpu0, 2)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    summary: dict[str, Any] = {}
+    with contextlib.suppress(ValueError):
+        summary = json.loads(out)
+    settle(1.0, "the monitor to leave")
+    steps_after, wall_after = one_pass()
+
+    def rate(n: int, w: float) -> float:
+        return n / w if w > 0 else 0.0
+
+    without = (rate(steps_without, wall_without) + rate(steps_after, wall_after)) / 2
+    trans = summary.get("topics", {}).get("/physreflect/transition", {})
+    return {
+        "without": {"steps": steps_without, "wall_s": round(wall_without, 3),
+                    "steps_per_s": round(rate(steps_without, wall_without), 1)},
+        "with": {"steps": steps_with, "wall_s": round(wall_with, 3),
+                 "steps_per_s": round(rate(steps_with, wall_with), 1)},
+        "without_after": {"steps": steps_after, "wall_s": round(wall_after, 3),
+                          "steps_per_s": round(rate(steps_after, wall_after), 1)},
+        "ratio": round(rate(steps_with, wall_with) / without, 3) if without else None,
+        "monitor_transitions": trans.get("count"),
+        "monitor_lost": sum(v.get("lost", 0) for v in summary.get("topics", {}).values()),
+        "monitor_decision_rate_mean_hz": summary.get("decision_rate_mean_hz"),
+        "monitor_cpu_s": cpu_mon,
+        "monitor_exit_code": proc.returncode,
+    }

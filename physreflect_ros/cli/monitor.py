@@ -91,17 +91,21 @@ def run(args: argparse.Namespace) -> int:
     if bridge is not None:
         for t, ty in node.types.items():
             bridge.add_topic(t, ty)
+    # SingleThreadedExecutor: rclpy.experimental.EventsExecutor (Jazzy 7.1.6) fails in spin_once with
+    # "SystemError: null argument to internal routine" once a raw subscription delivers
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     _say(f"watching {len(topics)} topics on ROS_DOMAIN_ID={domain} (loopback discovery)")
     end = state.start + args.duration if args.duration > 0 else math.inf
     try:
         if args.json:
-            _loop(executor, node, state, end, stop, bridge, None)
+            _loop(executor, node, state, end=end, stop=stop, bridge=bridge, tick=None)
         else:
-            _dashboard(executor, node, state, end, stop, bridge, domain, args.refresh)
+            _dashboard(executor, node, state, end=end, stop=stop, bridge=bridge, domain=domain, refresh=args.refresh)
     finally:
         summary = state.summary(clock(), steps=not args.no_steps)
+        summary["process_cpu_s"] = round(time.process_time(), 3)
+        summary["domain_id"] = domain
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown()
@@ -121,7 +125,7 @@ def _json_default(x: Any) -> Any:
         return str(x)
 
 
-def _loop(executor: Any, node: Any, state: Any, end: float, stop: dict[str, bool], bridge: Any,
+def _loop(executor: Any, node: Any, state: Any, *, end: float, stop: dict[str, bool], bridge: Any,
           tick: Any, period: float = 0.25) -> None:
     """Spin until `end` or a signal; call tick() about every `period` s, publish the summary to Foxglove at 1 Hz."""
     matched = False
@@ -146,7 +150,7 @@ def _loop(executor: Any, node: Any, state: Any, end: float, stop: dict[str, bool
             bridge.publish_summary(state.summary(now, steps=False), time.time_ns())
 
 
-def _dashboard(executor: Any, node: Any, state: Any, end: float, stop: dict[str, bool], bridge: Any,
+def _dashboard(executor: Any, node: Any, state: Any, *, end: float, stop: dict[str, bool], bridge: Any,
                domain: int, refresh: float) -> None:
     from rich.console import Console
     from rich.live import Live
@@ -157,5 +161,7 @@ def _dashboard(executor: Any, node: Any, state: Any, end: float, stop: dict[str,
     console = Console()
     with Live(render(state, time.monotonic(), domain_id=domain, foxglove_url=url), console=console,
               refresh_per_second=refresh, screen=False, transient=False) as live:
-        _loop(executor, node, state, end, stop, bridge,
-              lambda now: live.update(render(state, now, domain_id=domain, foxglove_url=url)), 1.0 / refresh)
+        def tick(now: float) -> None:
+            live.update(render(state, now, domain_id=domain, foxglove_url=url))
+
+        _loop(executor, node, state, end=end, stop=stop, bridge=bridge, tick=tick, period=1.0 / refresh)

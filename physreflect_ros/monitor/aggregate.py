@@ -82,7 +82,7 @@ class LatencyStat:
         if not self.count:
             return {"count": 0, "mean_ms": None, "p50_ms": None, "p95_ms": None, "max_ms": None}
         r = sorted(self.recent)
-        p95 = r[min(len(r) - 1, int(math.ceil(0.95 * len(r))) - 1)]
+        p95 = r[min(len(r) - 1, math.ceil(0.95 * len(r)) - 1)]
         return {"count": self.count, "mean_ms": round(self.total / self.count, 3),
                 "p50_ms": round(statistics.median(r), 3), "p95_ms": round(p95, 3), "max_ms": round(self.max, 3)}
 
@@ -294,7 +294,8 @@ class MonitorState:
         ep["variant"] = str(m.get("variant", "")) or ep["variant"]
         ep["seed"] = int(m.get("seed", 0))
         ep["stage_names"] = [str(s) for s in (m.get("stage_names") or [])]
-        ep["stages_done"] = [bool(s) for s in (m.get("stages_done") if m.get("stages_done") is not None else [])]
+        done = m.get("stages_done")
+        ep["stages_done"] = [] if done is None else [bool(s) for s in done]
         ep["stage_index"] = int(m.get("stage_index", ep["stage_index"]))
         if ep["stage_names"] and ep["stage_index"] < len(ep["stage_names"]):
             ep["stage_name"] = ep["stage_names"][ep["stage_index"]]

@@ -21,21 +21,27 @@ def _fmt(x: float | None, nd: int = 3) -> str:
     return f"{x:.{nd}f}"
 
 
-def sparkline(values: list[float], threshold: float | None = None, width: int = 40) -> Text:
-    """One character per value, scaled to the window's range; red above `threshold`."""
+def sparkline(values: list[float], threshold: float | None = None, width: int = 40, *, log: bool = False) -> Text:
+    """One character per value, scaled to the window's range (log10 when `log` and all > 0); red above `threshold`."""
     vals = values[-width:]
     finite = [v for v in vals if not math.isnan(v)]
     text = Text()
     if not finite:
         return text
-    lo = min(finite + ([threshold] if threshold is not None and not math.isnan(threshold) else []))
-    hi = max(finite + ([threshold] if threshold is not None and not math.isnan(threshold) else []))
+    has_tau = threshold is not None and not math.isnan(threshold)
+    log = log and min(finite) > 0 and (not has_tau or (threshold or 0.0) > 0)
+
+    def scale(v: float) -> float:
+        return math.log10(v) if log else v
+
+    pool = [scale(v) for v in finite] + ([scale(threshold or 0.0)] if has_tau else [])
+    lo, hi = min(pool), max(pool)
     span = hi - lo if hi > lo else 1.0
     for v in vals:
         if math.isnan(v):
             text.append(" ")
             continue
-        ch = BARS[1 + min(len(BARS) - 2, int((v - lo) / span * (len(BARS) - 2)))]
+        ch = BARS[1 + min(len(BARS) - 2, int((scale(v) - lo) / span * (len(BARS) - 2)))]
         over = threshold is not None and not math.isnan(threshold) and v > threshold
         text.append(ch, style="red" if over else "green")
     return text
@@ -50,6 +56,7 @@ def render(state: MonitorState, now: float, *, domain_id: int | None = None, fox
         head.append(f"  ROS_DOMAIN_ID={domain_id}")
     head.append(f"  {s['elapsed_s']:.0f} s")
     head.append(f"  decision rate {s['decision_rate_hz']:.1f} Hz", style="bold cyan")
+    head.append(f" (mean {s['decision_rate_mean_hz']:.1f} Hz)")
     if foxglove_url:
         head.append(f"  foxglove {foxglove_url}", style="magenta")
 
@@ -72,9 +79,11 @@ def render(state: MonitorState, now: float, *, domain_id: int | None = None, fox
     dec.add_column(style="bold")
     dec.add_column()
     dec.add_column()
-    dec.add_row("min E / step", sparkline([r.best for r in recent], tau_e),
+    dec.add_row("", Text(f"last {len(recent)} steps, log scale for E; red: above the threshold", style="dim"), "")
+    dec.add_row("min E / step", sparkline([r.best for r in recent], tau_e, log=True),
                 f"last {_fmt(recent[-1].best if recent else None)}  tau_E {_fmt(tau_e)}")
-    dec.add_row("median E", sparkline([r.median_energy[-1] if r.median_energy else math.nan for r in recent], tau_e),
+    dec.add_row("median E", sparkline([r.median_energy[-1] if r.median_energy else math.nan for r in recent], tau_e,
+                                          log=True),
                 f"last {_fmt(recent[-1].median_energy[-1] if recent and recent[-1].median_energy else None)}")
     dec.add_row("||delta||", sparkline([r.delta_norm for r in recent], tau_d),
                 f"last {_fmt(recent[-1].delta_norm if recent else None)}  tau_delta {_fmt(tau_d)}")

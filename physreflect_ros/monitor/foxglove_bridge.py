@@ -33,13 +33,12 @@ class FoxgloveBridge:
 
     def __init__(self, port: int = DEFAULT_PORT, *, name: str = "physreflect monitor") -> None:
         import foxglove
-
         from physreflect_ros.bag.typestore import typestore
 
         self._fg = foxglove
         self.store = typestore()
         self.context = foxglove.Context()
-        self.server = foxglove.start_server(name=name, host=HOST, port=port, context=self.context)
+        self.server: Any = foxglove.start_server(name=name, host=HOST, port=port, context=self.context)
         self.channels: dict[str, Any] = {}
         self.published = 0
         self._summary = foxglove.Channel(

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import Pose, PoseArray, WrenchStamped
-from physreflect_msgs.msg import ActionSegment, ArmObservation, EpisodeCommand, EpisodeStatus, StepReport
+from physreflect_msgs.msg import ActionSegment, ArmObservation, EpisodeCommand, EpisodeStatus, StepReport, Transition
 from sensor_msgs.msg import Image, JointState
 
 from physreflect_ros.graph.records import diagnostics_arrays
@@ -82,6 +82,8 @@ class ArmDriver(ManagedNode):
         self.stage_events: list[str] = []
         self._camera_ok = True
         self.success = False
+        self.resample_count = 0
+        self.reflection_count = 0
 
     # lifecycle ------------------------------------------------------------------------------------
     def setup(self) -> None:
@@ -97,6 +99,8 @@ class ArmDriver(ManagedNode):
         self.pub_image = advertise(self, Image, Topics.IMAGE_OVERHEAD, SENSOR_QOS)
         subscribe(self, ActionSegment, Topics.ACTION, self._on_action, COMMAND_QOS)
         subscribe(self, EpisodeCommand, Topics.EPISODE_COMMAND, self._on_command, COMMAND_QOS)
+        # the status reports resamples and reflections so far: counted from the reflector's Transitions
+        subscribe(self, Transition, Topics.TRANSITION, self._on_transition, RELIABLE_QOS)
         self.create_timer(0.05, self._watchdog)
         if self.params["sensor_rate_hz"] > 0:
             self.create_timer(1.0 / self.params["sensor_rate_hz"], self._publish_sensors)
@@ -138,6 +142,8 @@ class ArmDriver(ManagedNode):
         self.holding = ""
         self.stage_events = []
         self.success = False
+        self.resample_count = 0
+        self.reflection_count = 0
         self.last_command = time.monotonic()
         self._publish_status(EpisodeStatus.EVENT_START)
         self._publish_observation(0)
@@ -228,6 +234,11 @@ class ArmDriver(ManagedNode):
             reason = "success" if out.success else ("failed" if rep.failed else "timeout")
             self._publish_status(EpisodeStatus.EVENT_END, reason=reason)
 
+    def _on_transition(self, msg: Transition) -> None:
+        if msg.episode_id == self.episode_id:
+            self.resample_count += max(0, int(msg.attempts) - 1)
+            self.reflection_count += int(msg.reflection_triggered)
+
     def _watchdog(self) -> None:
         if not self.active or self.holding:
             return
@@ -269,6 +280,7 @@ class ArmDriver(ManagedNode):
         s.done = not self.active
         s.termination_reason = reason
         s.driver_state = self.holding or ("running" if self.active else "idle")
+        s.resample_count, s.reflection_count = self.resample_count, self.reflection_count
         s.disturbances_fired = [e for e in self.stage_events if not e.startswith("stage")]
         self.pub_status.publish(s)
 

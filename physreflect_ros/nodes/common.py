@@ -106,7 +106,7 @@ def declare_parameters(node: Node, params: Sequence[Param]) -> dict[str, Any]:
     return values
 
 
-def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> int:
+def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     """Jazzy shutdown idiom around one node; a bad parameter exits 2 with the message, not a traceback."""
     rclpy.init(args=args)
     node: Node | None = None

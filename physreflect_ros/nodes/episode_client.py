@@ -105,9 +105,13 @@ class EpisodeClient(Node):
             and self.count_publishers(Topics.EPISODE_STATUS) >= 1
         )
 
-    def recorder_ready(self) -> bool:
-        """The recorder subscribes to the loop's topics (it is one more subscriber on each)."""
-        return self.count_subscribers(Topics.EPISODE_COMMAND) >= 2 and self.count_subscribers(Topics.TRANSITION) >= 3
+    def recorder_ready(self, name: str = "recorder") -> bool:
+        """The recorder node subscribes to the loop's topics (checked by node name, so another
+        listener such as a monitor cannot stand in for it)."""
+        return all(
+            any(info.node_name == name for info in self.get_subscriptions_info_by_topic(self.resolve_topic_name(t)))
+            for t in (Topics.EPISODE_COMMAND, Topics.TRANSITION, Topics.ACTION)
+        )
 
     def run_episode(self, episode_id: int, seed: int, *, task: str = "", disturbances: str = "",
                     max_steps: int = 0, timeout_s: float = 300.0,
