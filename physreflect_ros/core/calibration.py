@@ -98,8 +98,15 @@ def calibrate_tau_delta(
     quantile: float = 0.95,
     scale: np.ndarray | None = None,
 ) -> TauDelta:
-    """tau_delta from held-out discrepancies (N,D): quantile of global and per-block L2 norms."""
-    q = _quantile_arg(quantile)
+    """tau_delta from held-out discrepancies (N,D): quantiles of the global and per-block L2 norms.
+
+    A step is flagged when the global norm OR any block exceeds its tolerance, so each of the
+    1 + n_blocks tolerances is set at the Bonferroni-corrected quantile 1 - (1 - quantile) / (1 +
+    n_blocks): then at most a (1 - quantile) fraction of held-out successful steps is flagged. With
+    plain per-test quantiles, 11 blocks at 95% each flagged about 40% of in-distribution steps.
+    """
+    q_nominal = _quantile_arg(quantile)
+    q = 1.0 - (1.0 - q_nominal) / (1 + len(spec.blocks))
     d = np.asarray(discrepancies, dtype=np.float64)
     if d.ndim != 2 or d.shape[1] != spec.dim or d.shape[0] == 0:
         msg = f"discrepancies must be (N>=1, {spec.dim}), got {d.shape}"
@@ -113,7 +120,7 @@ def calibrate_tau_delta(
         d = d / sc
     g = float(np.quantile(np.linalg.norm(d, axis=1), q))
     blocks = {k: float(np.quantile(np.linalg.norm(d[:, spec.block(k)], axis=1), q)) for k in spec.blocks}
-    return TauDelta(g, blocks, None if sc is None else sc.tolist(), q)
+    return TauDelta(g, blocks, None if sc is None else sc.tolist(), q_nominal)
 
 
 def one_step_discrepancies(

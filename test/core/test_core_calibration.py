@@ -25,14 +25,17 @@ def test_tau_delta_global_and_blocks() -> None:
     spec = StateSpec(("a", "b", "c"), {"pos": (0, 2), "flag": (2, 3)})
     d = np.array([[3, 4, 0], [0, 0, 2], [6, 8, 0]], dtype=float)  # global norms 5, 2, 10
     td = calibrate_tau_delta(d, spec, quantile=0.5)
-    assert td.global_ == pytest.approx(5.0)
-    assert td.per_block == pytest.approx({"pos": 5.0, "flag": 0.0})
-    ex, parts = td.exceeded(np.array([0, 0, 1.0]), spec)
+    # 3 tests (global + 2 blocks): each at the Bonferroni quantile 1 - 0.5/3 = 5/6; numpy's linear
+    # interpolation over 3 sorted values puts it at position 5/3: global [2,5,10] -> 5 + 2/3*5
+    assert td.global_ == pytest.approx(25 / 3)
+    assert td.per_block == pytest.approx({"pos": 25 / 3, "flag": 4 / 3})  # pos [0,5,10], flag [0,0,2]
+    assert td.quantile == 0.5  # the nominal level is what is recorded
+    ex, parts = td.exceeded(np.array([0, 0, 1.5]), spec)
     assert ex and parts == ["flag"]
-    ex, parts = td.exceeded(np.array([6, 0, 0.0]), spec)
+    ex, parts = td.exceeded(np.array([9, 0, 0.0]), spec)
     assert parts == ["global", "pos"]
     scaled = calibrate_tau_delta(d, spec, quantile=0.5, scale=np.array([1, 1, 2.0]))
-    assert scaled.per_block["flag"] == 0.0 and scaled.exceeded(np.array([0, 0, 1.0]), spec)[0]
+    assert scaled.per_block["flag"] == pytest.approx(2 / 3) and scaled.exceeded(np.array([0, 0, 1.5]), spec)[0]
     assert TauDelta.from_dict(td.to_dict()) == td
     with pytest.raises(ShapeError):
         calibrate_tau_delta(np.zeros((2, 4)), spec)
@@ -50,3 +53,13 @@ def test_auroc_hand_values() -> None:
     assert auroc(p, n) == pytest.approx(brute)
     with pytest.raises(ShapeError):
         auroc([], [1.0])
+
+
+def test_tau_delta_flags_at_most_the_nominal_fraction_of_held_out_steps() -> None:
+    names = tuple(f"x{i}" for i in range(22))
+    spec = StateSpec(names, {f"b{k}": (2 * k, 2 * k + 2) for k in range(11)})
+    rng = np.random.default_rng(3)
+    calib, fresh = rng.normal(size=(20000, 22)), rng.normal(size=(20000, 22))
+    td = calibrate_tau_delta(calib, spec, quantile=0.95)
+    rate = np.mean([td.exceeded(row, spec)[0] for row in fresh[:4000]])
+    assert rate <= 0.06, f"{rate:.3f} of in-distribution steps flagged (nominal 0.05)"
