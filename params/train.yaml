@@ -11,7 +11,8 @@ phase1:
   epochs_joint: 20            # (a) policy + F + G on D_mix
   epochs_refine: 10           # (b) F + G on D_hq
   epochs_align: 2             # (c) policy under lambda_feas * E[E_feas], F/G frozen
-  align_lr: 0.0001             # (c) fine-tunes: at lr 1e-3 the 32-sample batches undid stage (a)'s fit
+  align_lr: 0.0001            # (c) fine-tunes: at lr 1e-3 the 32-sample batches undid stage (a)'s fit
+  lr_decay: none              # (a), (b) constant lr; "cosine" lowered the policy NLL (-2.78 vs -2.70 at stage a's end) but not closed-loop success
   align_steps_per_epoch: 100
   align_batch_size: 32
   align_samples_per_component: 2
