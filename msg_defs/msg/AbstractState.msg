@@ -11,6 +11,7 @@ string task                     # task name, e.g. "drawer_cycle"
 string instruction              # instruction l the state was computed for (without guidance)
 uint8 stage_index               # index of the current task stage, 0-based, into stage_names
 string stage_name               # name of the current task stage
+bool episode_done               # the episode ended with the previous step: this state is terminal, no decision follows
 float32[] state                 # s_t, shape (D,); units per field: *_pos/_rel m, *_rpy/angle rad, force N, torque N m, flags 0/1
 string[] field_names            # shape (D,) at step 0, else empty: name of each state field, e.g. "ee_pos.x"
 string[] block_names            # at step 0, else empty: named contiguous blocks, e.g. "ee_pos", "obj0"

@@ -6,6 +6,7 @@ std_msgs/Header header          # stamp: observation time; frame_id: arm base fr
 uint32 episode_id               # episode
 uint32 step_id                  # control steps executed so far in the episode (0 = just reset)
 int32 decision_step             # decision step t this observation starts; -1 inside a multi-action segment
+bool episode_done               # the episode ended with the step that led here: no decision follows
 string task                     # task name
 string instruction              # the episode's language instruction l (from the task's templates)
 float64 sim_time                # simulator time, s (robot clock on hardware)

@@ -20,6 +20,6 @@ bool success                    # task complete
 bool done                       # episode over
 string termination_reason       # "", "success", "timeout", "aborted", "error: ..."
 string driver_state             # arm_driver: "idle", "running", "holding: <why>"
-uint32 resample_count           # resamples so far in the episode (from the Transitions the driver has seen)
-uint32 reflection_count         # guidance tokens issued so far
+uint32 resample_count           # resamples behind the executed segments so far
+uint32 reflection_count         # guidance tokens that took effect so far (a new token in an executed segment)
 string[] disturbances_fired     # "name@step" of each disturbance event so far

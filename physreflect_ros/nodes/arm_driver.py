@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import Pose, PoseArray, WrenchStamped
-from physreflect_msgs.msg import ActionSegment, ArmObservation, EpisodeCommand, EpisodeStatus, StepReport, Transition
+from physreflect_msgs.msg import ActionSegment, ArmObservation, EpisodeCommand, EpisodeStatus, StepReport
 from sensor_msgs.msg import Image, JointState
 
 from physreflect_ros.graph.records import diagnostics_arrays
@@ -84,6 +84,7 @@ class ArmDriver(ManagedNode):
         self.success = False
         self.resample_count = 0
         self.reflection_count = 0
+        self._last_token = ""
 
     # lifecycle ------------------------------------------------------------------------------------
     def setup(self) -> None:
@@ -99,8 +100,6 @@ class ArmDriver(ManagedNode):
         self.pub_image = advertise(self, Image, Topics.IMAGE_OVERHEAD, SENSOR_QOS)
         subscribe(self, ActionSegment, Topics.ACTION, self._on_action, COMMAND_QOS)
         subscribe(self, EpisodeCommand, Topics.EPISODE_COMMAND, self._on_command, COMMAND_QOS)
-        # the status reports resamples and reflections so far: counted from the reflector's Transitions
-        subscribe(self, Transition, Topics.TRANSITION, self._on_transition, RELIABLE_QOS)
         self.create_timer(0.05, self._watchdog)
         if self.params["sensor_rate_hz"] > 0:
             self.create_timer(1.0 / self.params["sensor_rate_hz"], self._publish_sensors)
@@ -144,6 +143,7 @@ class ArmDriver(ManagedNode):
         self.success = False
         self.resample_count = 0
         self.reflection_count = 0
+        self._last_token = ""
         self.last_command = time.monotonic()
         self._publish_status(EpisodeStatus.EVENT_START)
         self._publish_observation(0)
@@ -181,6 +181,12 @@ class ArmDriver(ManagedNode):
             self._reject("action_segment", why)
             return
         self.last_command = time.monotonic()
+        # counted from the commands themselves (subscribing to Transition for this cost the driver
+        # a third of its CPU): resamples behind each segment, and guidance tokens as they take effect
+        self.resample_count += max(0, int(msg.attempts) - 1)
+        if msg.guidance_token and msg.guidance_token != self._last_token:
+            self.reflection_count += 1
+        self._last_token = msg.guidance_token
         if self.holding:
             self.get_logger().info("commands resumed: leaving hold")
             self.holding = ""
@@ -199,7 +205,7 @@ class ArmDriver(ManagedNode):
             events.extend(out.info["events"])
             limit_hit = env.step_count >= self.max_steps
             last = out.done or limit_hit or i == len(rows) - 1
-            self._publish_observation(self.expected_step + 1 if last else -1)
+            self._publish_observation(self.expected_step + 1 if last else -1, done=bool(out.done or limit_hit))
             if out.done or limit_hit:
                 break
         if out is None:
@@ -234,11 +240,6 @@ class ArmDriver(ManagedNode):
             reason = "success" if out.success else ("failed" if rep.failed else "timeout")
             self._publish_status(EpisodeStatus.EVENT_END, reason=reason)
 
-    def _on_transition(self, msg: Transition) -> None:
-        if msg.episode_id == self.episode_id:
-            self.resample_count += max(0, int(msg.attempts) - 1)
-            self.reflection_count += int(msg.reflection_triggered)
-
     def _watchdog(self) -> None:
         if not self.active or self.holding:
             return
@@ -250,13 +251,14 @@ class ArmDriver(ManagedNode):
             self._publish_status(EpisodeStatus.EVENT_STAGE)
 
     # publishing -----------------------------------------------------------------------------------
-    def _publish_observation(self, decision_step: int) -> None:
+    def _publish_observation(self, decision_step: int, done: bool = False) -> None:
         env = self.env
         o = env.history[-1]
         m = ArmObservation()
         m.header.stamp = stamp_now(self)
         m.header.frame_id = "base"
         m.episode_id, m.step_id, m.decision_step = self.episode_id or 0, int(o.step), int(decision_step)
+        m.episode_done = done
         m.task, m.instruction, m.sim_time = self.task, env.instruction, float(o.time)
         m.qpos, m.qvel, m.tcp_pos = _f64(o.qpos), _f64(o.qvel), _f64(o.tcp_pos)
         m.tcp_mat = _f64(o.tcp_mat)

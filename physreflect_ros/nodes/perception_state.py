@@ -88,6 +88,7 @@ class PerceptionState(Node):
         out.episode_id, out.step_id = m.episode_id, int(m.decision_step)
         out.task, out.instruction = m.task, m.instruction
         out.stage_index, out.stage_name = int(m.stage), ""
+        out.episode_done = bool(m.episode_done)
         out.state = as_array(s, "float32")
         if out.step_id == 0:  # the layout once per episode; the digest in every message
             out.field_names, out.block_names = self._names, self._blocks

@@ -1,8 +1,9 @@
 """policy_sampler: samples K candidate segments a^{(i)} ~ Phi(. | s_t, l (+) g) (Algorithm 2, line 3).
 
-Samples step t once it has s_t (physreflect/state) and the Transition of step t-1 (which carries the
-guidance token the reflector issued, so l (+) g and the sampling adjustments are in force before
-the next sample), and again on every ResampleRequest. Each attempt's seed is a function of
+Samples step t once it has s_t (physreflect/state) and, in variants that reflect, the Transition of
+step t-1 (which carries the guidance token the reflector issued, so l (+) g and the sampling
+adjustments are in force before the next sample); variants without reflection sample on s_t
+alone. It samples again on every ResampleRequest, and never for a terminal state. Each attempt's seed is a function of
 (episode seed, step, attempt), so the graph samples what the in-process runner samples.
 """
 
@@ -71,10 +72,19 @@ class PolicySampler(DecisionNode):
             return
         if len(self.states) > 1000:  # states of episodes that never started: bound the memory
             self.states.clear()
+        if msg.episode_done:
+            return  # terminal state: no decision follows
         self.states[(int(msg.episode_id), int(msg.step_id))] = s
+        ahead = msg.episode_id == self.episode_id and msg.step_id > self.next_step
+        if ahead and not self.controller.variant.reflection:
+            # nothing the reflector says can change the next sample: no need to wait for the Transition
+            self.states.pop((msg.episode_id, self.next_step), None)
+            self.next_step = int(msg.step_id)
         self._try_sample()
 
     def _on_transition(self, msg: Transition) -> None:
+        if not self.controller.variant.reflection:
+            return  # the next step was sampled on its state already (see _on_state)
         if msg.episode_id != self.episode_id or msg.step_id != self.next_step:
             return
         from physreflect_ros.core.reflection import Reflection

@@ -68,16 +68,17 @@ def _assert_same_transitions(graph: list[dict], inproc: list[dict]) -> None:
             assert plain_equal(value, other), f"step {g['step_id']}: {key} differs: graph {value!r} vs {other!r}"
 
 
+@pytest.mark.parametrize("variant", ["full", "no_reflection"])
 def test_run_records_every_step_and_equals_the_in_process_runner(tiny_models: Path, tmp_path: Path,
-                                                                  ros_environ: dict[str, str]) -> None:
+                                                                  ros_environ: dict[str, str], variant: str) -> None:
     from physreflect_ros.graph.episode import episode_seed
 
     bag = tmp_path / "run1"
     exe = Path(sys.executable).with_name("physreflect")
     proc = subprocess.run(
-        [str(exe), "run", "--models", str(tiny_models), "--task", "drawer_cycle", "--variant", "full",
+        [str(exe), "run", "--models", str(tiny_models), "--task", "drawer_cycle", "--variant", variant,
          "--episodes", "1", "--seed", "3", "--max-steps", "25", "--bag", str(bag), "--json",
-         "--domain-id", str(_domain(1))],
+         "--domain-id", str(_domain(1 if variant == "full" else 5))],
         env=ros_environ, capture_output=True, text=True, timeout=240, check=False,
     )
     assert proc.returncode == 0, f"run exited {proc.returncode}\nstderr:\n{proc.stderr[-3000:]}"
@@ -114,7 +115,7 @@ def test_run_records_every_step_and_equals_the_in_process_runner(tiny_models: Pa
             topics=["/physreflect/transition"]))
     assert n == 25
     # and the graph produced exactly what the in-process runner produces for the same seed
-    _assert_same_transitions(trans, _in_process(tiny_models, "full", "drawer_cycle",
+    _assert_same_transitions(trans, _in_process(tiny_models, variant, "drawer_cycle",
                                                 episode_seed(3, "drawer_cycle", 0), 25))
 
 
