@@ -138,35 +138,36 @@ class Launcher:
             log.flush()  # type: ignore[attr-defined]
         log.close()  # type: ignore[attr-defined]
 
-    def peak_rss_mb(self) -> dict[str, float | None]:
-        """Peak resident memory (VmHWM) of each live node process, MiB (None when it is gone)."""
+    def _per_node(self, read: Callable[[int], float | None]) -> dict[str, float | None]:
+        """read(pid) for each live node process (None for a node that is gone or unreadable)."""
         out: dict[str, float | None] = {}
         for n in self.nodes:
             out[n.spec.name] = None
-            if n.proc is None or not n.alive:
-                continue
-            try:
-                for line in Path(f"/proc/{n.proc.pid}/status").read_text().splitlines():
-                    if line.startswith("VmHWM:"):
-                        out[n.spec.name] = int(line.split()[1]) / 1024.0
-            except OSError:
-                pass
+            if n.proc is not None and n.alive:
+                with contextlib.suppress(OSError, IndexError, ValueError):  # the process left meanwhile
+                    out[n.spec.name] = read(n.proc.pid)
         return out
+
+    def peak_rss_mb(self) -> dict[str, float | None]:
+        """Peak resident memory (VmHWM) of each live node process, MiB."""
+
+        def vmhwm(pid: int) -> float | None:
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+            return None
+
+        return self._per_node(vmhwm)
 
     def cpu_seconds(self) -> dict[str, float | None]:
         """CPU time (user + system) each live node process has used so far, s."""
         tick = os.sysconf("SC_CLK_TCK")
-        out: dict[str, float | None] = {}
-        for n in self.nodes:
-            out[n.spec.name] = None
-            if n.proc is None or not n.alive:
-                continue
-            try:
-                fields = Path(f"/proc/{n.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-                out[n.spec.name] = (int(fields[11]) + int(fields[12])) / tick
-            except (OSError, IndexError, ValueError):
-                pass
-        return out
+
+        def cpu(pid: int) -> float:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / tick
+
+        return self._per_node(cpu)
 
     def status(self) -> list[dict[str, object]]:
         """One row per node: name, pid, alive, exit code, restarts, uptime."""
