@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -70,27 +71,24 @@ class MLP(nn.Module):
         return self.net(x)
 
 
-def _register_norm(module: nn.Module, stats: NormStats) -> None:
-    for name, arr in (
+def _norm_arrays(stats: NormStats) -> tuple[tuple[str, np.ndarray], ...]:
+    return (
         ("s_mean", stats.state_mean),
         ("s_std", stats.state_std),
         ("a_mean", stats.action_mean),
         ("a_std", stats.action_std),
         ("d_mean", stats.delta_mean),
         ("d_std", stats.delta_std),
-    ):
+    )
+
+
+def _register_norm(module: nn.Module, stats: NormStats) -> None:
+    for name, arr in _norm_arrays(stats):
         module.register_buffer(name, torch.as_tensor(arr, dtype=torch.float32).clone())
 
 
 def _set_norm(module: nn.Module, stats: NormStats) -> None:
-    for name, arr in (
-        ("s_mean", stats.state_mean),
-        ("s_std", stats.state_std),
-        ("a_mean", stats.action_mean),
-        ("a_std", stats.action_std),
-        ("d_mean", stats.delta_mean),
-        ("d_std", stats.delta_std),
-    ):
+    for name, arr in _norm_arrays(stats):
         buf = getattr(module, name)
         new = torch.as_tensor(arr, dtype=torch.float32)
         if new.shape != buf.shape:
@@ -111,8 +109,8 @@ def _check_dims(cfg: ModelConfig, stats: NormStats | None) -> NormStats:
     return stats
 
 
-class ForwardModel(nn.Module):
-    """F_theta: predicts the normalized residual (s' - s - d_mean) / d_std from normalized (s, a)."""
+class NormalizedModule(nn.Module):
+    """A model that carries its state/action/delta normalizers as buffers (saved with its weights)."""
 
     s_mean: torch.Tensor
     s_std: torch.Tensor
@@ -125,13 +123,20 @@ class ForwardModel(nn.Module):
         super().__init__()
         self.config = config
         _register_norm(self, _check_dims(config, stats))
-        self.mlp = MLP(
-            config.state_dim + config.action_dim, config.hidden, config.state_dim, layer_norm=config.layer_norm
-        )
 
     def set_normalization(self, stats: NormStats) -> None:
         """Replace the stored normalizers (before training)."""
         _set_norm(self, _check_dims(self.config, stats))
+
+
+class ForwardModel(NormalizedModule):
+    """F_theta: predicts the normalized residual (s' - s - d_mean) / d_std from normalized (s, a)."""
+
+    def __init__(self, config: ModelConfig, stats: NormStats | None = None) -> None:
+        super().__init__(config, stats)
+        self.mlp = MLP(
+            config.state_dim + config.action_dim, config.hidden, config.state_dim, layer_norm=config.layer_norm
+        )
 
     def normalized_delta(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Predicted normalized residual delta for raw-unit s (...,D) and a (...,A)."""
@@ -147,27 +152,14 @@ class ForwardModel(nn.Module):
         return (s_next - s - self.d_mean) / self.d_std
 
 
-class InverseModel(nn.Module):
+class InverseModel(NormalizedModule):
     """G_psi: reconstructs the normalized action from normalized s and normalized delta (s' - s)."""
 
-    s_mean: torch.Tensor
-    s_std: torch.Tensor
-    a_mean: torch.Tensor
-    a_std: torch.Tensor
-    d_mean: torch.Tensor
-    d_std: torch.Tensor
-
     def __init__(self, config: ModelConfig, stats: NormStats | None = None) -> None:
-        super().__init__()
-        self.config = config
-        _register_norm(self, _check_dims(config, stats))
+        super().__init__(config, stats)
         # the transition is fed as (s, s'-s): the delta carries the action's effect at a scale the
         # network sees directly, instead of a small difference of two large normalized states
         self.mlp = MLP(2 * config.state_dim, config.hidden, config.action_dim, layer_norm=config.layer_norm)
-
-    def set_normalization(self, stats: NormStats) -> None:
-        """Replace the stored normalizers (before training)."""
-        _set_norm(self, _check_dims(self.config, stats))
 
     def normalized_action(self, s: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
         """Reconstructed action in normalized units for raw-unit s, s' (...,D)."""
