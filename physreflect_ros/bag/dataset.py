@@ -29,9 +29,7 @@ from physreflect_ros.bag.reader import ReadReport, iter_messages
 from physreflect_ros.core.errors import DatasetError
 from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.core.training import TransitionDataset
-
-TRANSITION_TOPIC = "/physreflect/transition"
-TRANSITION_TYPE = "physreflect_msgs/msg/Transition"
+from physreflect_ros.graph.records import TRANSITION_TOPIC, TRANSITION_TYPE
 
 
 @dataclass

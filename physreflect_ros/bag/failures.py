@@ -26,8 +26,7 @@ import numpy as np
 
 from physreflect_ros.bag.errors import BagError
 from physreflect_ros.bag.reader import ReadReport, iter_messages
-
-TRANSITION_TYPE = "physreflect_msgs/msg/Transition"
+from physreflect_ros.graph.records import TRANSITION_TYPE
 
 
 @dataclass

@@ -106,10 +106,7 @@ def _graph_run(args: argparse.Namespace, seeds: list[int]) -> dict[str, Any]:
     try:
         rclpy.init(domain_id=launcher.domain_id)
         client = EpisodeClient("bench_client")
-        client.spin_until(client.graph_ready, 120, "the graph", launcher.poll)
-        client.spin_until(client.recorder_ready, 30, "the recorder", launcher.poll)
-        end = time.monotonic() + 1.0
-        client.spin_until(lambda: time.monotonic() > end, 5, "discovery to settle")
+        client.wait_for_graph(launcher.poll)
         cpu0 = launcher.cpu_seconds()
         t0 = time.perf_counter()
         for e, seed in enumerate(seeds):

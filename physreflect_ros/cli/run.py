@@ -107,11 +107,7 @@ def _drive(args: argparse.Namespace, launcher: Any, say: Any, episode_seed: Any)
     client = EpisodeClient(f"run_client_{launcher.domain_id}")
     alive = launcher.poll
     try:
-        client.spin_until(client.graph_ready, 120.0, "every node of the graph to come up", alive)
-        client.spin_until(client.recorder_ready, 30.0, "the recorder to subscribe", alive)
-        # discovery between the other processes settles a little after we see them
-        end = time.monotonic() + 1.0
-        client.spin_until(lambda: time.monotonic() > end, 5.0, "discovery to settle", alive)
+        client.wait_for_graph(alive)
         outcomes = []
         for e in range(args.episodes):
             seed = episode_seed(args.seed, args.task, e)

@@ -21,11 +21,10 @@ from typing import Any
 import numpy as np
 
 from physreflect_ros.core.controller import Controller
-from physreflect_ros.graph.records import TRANSITION_TYPE, transition_record
+from physreflect_ros.graph.records import TRANSITION_TOPIC, TRANSITION_TYPE, transition_record
 
 # sink(topic, typename, plain, stamp_ns)
 Sink = Callable[[str, str, dict[str, Any], int], None]
-TRANSITION_TOPIC = "/physreflect/transition"
 SOURCES = ("policy", "expert", "noisy_expert")
 
 

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 TRANSITION_TYPE = "physreflect_msgs/msg/Transition"
+TRANSITION_TOPIC = "/physreflect/transition"  # as recorded by the graph (and written by collect)
 
 
 def header(stamp_ns: int, frame_id: str = "base") -> dict[str, Any]:

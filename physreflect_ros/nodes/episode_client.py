@@ -113,6 +113,15 @@ class EpisodeClient(Node):
             for t in (Topics.EPISODE_COMMAND, Topics.TRANSITION, Topics.ACTION)
         )
 
+    def wait_for_graph(self, alive: Callable[[], bool] | None = None, timeout_s: float = 120.0,
+                       settle_s: float = 1.0) -> None:
+        """Wait until every node is up and the recorder subscribes, then let discovery between the
+        other processes settle (they match each other a little after we see them)."""
+        self.spin_until(self.graph_ready, timeout_s, "every node of the graph to come up", alive)
+        self.spin_until(self.recorder_ready, 30.0, "the recorder to subscribe", alive)
+        end = time.monotonic() + settle_s
+        self.spin_until(lambda: time.monotonic() > end, settle_s + 5.0, "discovery to settle", alive)
+
     def run_episode(self, episode_id: int, seed: int, *, task: str = "", disturbances: str = "",
                     max_steps: int = 0, timeout_s: float = 300.0,
                     alive: Callable[[], bool] | None = None) -> EpisodeOutcome:

@@ -34,8 +34,7 @@ def test_monitor_summary_equals_the_bag_of_the_same_run(tiny_models: Path, tmp_p
     try:
         rclpy.init(domain_id=domain)
         client = EpisodeClient("monitor_test_client")
-        client.spin_until(client.graph_ready, 120, "the graph", launcher.poll)
-        client.spin_until(client.recorder_ready, 30, "the recorder", launcher.poll)
+        client.wait_for_graph(launcher.poll, settle_s=0.0)
         # the monitor in a second process, as a user's second terminal would run it
         proc = subprocess.Popen([str(exe), "monitor", "--duration", "10", "--json", "--domain-id", str(domain)],
                                 env=ros_environ, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

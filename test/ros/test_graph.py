@@ -133,10 +133,7 @@ class _Graph:
         self.launcher.start()
         rclpy.init(domain_id=self.domain)
         self.client = EpisodeClient("test_client")
-        self.client.spin_until(self.client.graph_ready, 120, "the graph", self.launcher.poll)
-        self.client.spin_until(self.client.recorder_ready, 30, "the recorder", self.launcher.poll)
-        end = time.monotonic() + 1.0
-        self.client.spin_until(lambda: time.monotonic() > end, 5, "discovery to settle")
+        self.client.wait_for_graph(self.launcher.poll)
         return self
 
     def pid(self, name: str) -> int:
