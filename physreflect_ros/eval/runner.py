@@ -1,0 +1,476 @@
+"""Run every (task, variant, seed, episode) job of an evaluation, resumably, in-process or over the graph.
+
+In-process (default): graph.episode.run_episode with graph.factory.load_controller, the same core
+calls the nodes make. With workers > 1 the jobs go to a multiprocessing pool (spawn context: no
+forked torch/MuJoCo state); each worker runs torch on one thread and loads each variant's controller
+once, on first use. Results come back to this process, the only writer of OUT/episodes.jsonl.
+
+Episode records do not depend on the worker that ran them: the scene, instruction and disturbances
+are functions of the sim seed, the candidates of (sim seed, step, attempt), and Controller.start_episode
+resets the policy and the guidance; so a resumed or parallel run gives the same numbers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from physreflect_ros.eval.errors import EvalConfigError, EvalError, ResumeError
+from physreflect_ros.eval.records import (
+    DISTURBANCE_LEVELS,
+    EPISODES_FILE,
+    EXPERT,
+    RECORD_VERSION,
+    STEP_FIELDS,
+    TASKS,
+    VARIANTS,
+    EpisodeLog,
+    Job,
+    make_jobs,
+    missing,
+    read_episodes,
+    record_key,
+    round_sig,
+)
+from physreflect_ros.eval.stats import describe
+
+CONFIG_FILE = "config.json"
+SESSIONS_FILE = "sessions.jsonl"
+MODES = ("in_process", "graph")
+# settings that change what an episode does: a resumed run must match them exactly
+FINGERPRINT_KEYS = ("disturb", "max_steps", "mode", "record_version")
+Log = Callable[[str], None]
+
+
+def parse_names(text: str, known: Sequence[str], what: str) -> tuple[str, ...]:
+    """'all' or a comma list of known names (order kept, duplicates dropped); EvalConfigError otherwise."""
+    items = [t.strip() for t in str(text).split(",") if t.strip()]
+    if items == ["all"]:
+        return tuple(known)
+    bad = [t for t in items if t not in known]
+    if bad or not items:
+        msg = f"unknown {what} {', '.join(map(repr, bad)) or repr(text)}; known: {', '.join(known)} (or 'all')"
+        raise EvalConfigError(msg)
+    return tuple(dict.fromkeys(items))
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """'1000' or '1000,1001,...' -> base seeds (non-negative ints, duplicates dropped)."""
+    try:
+        seeds = [int(s) for s in str(text).split(",") if s.strip()]
+    except ValueError:
+        msg = f"--seeds must be an integer or a comma list of integers, got {text!r}"
+        raise EvalConfigError(msg) from None
+    if not seeds or any(s < 0 for s in seeds):
+        msg = f"--seeds must list non-negative integers, got {text!r}"
+        raise EvalConfigError(msg)
+    return tuple(dict.fromkeys(seeds))
+
+
+@dataclass
+class EvalConfig:
+    """What to evaluate and how; validated on construction."""
+
+    tasks: tuple[str, ...] = TASKS
+    variants: tuple[str, ...] = VARIANTS
+    seeds: tuple[int, ...] = (1000,)
+    episodes: int = 20
+    out: Path = Path("results/eval")
+    models: Path = Path("models")
+    disturb: str = "none"
+    max_steps: int = 0  # decision-step cap per episode; 0 = the task's own
+    workers: int = 1
+    mode: str = "in_process"
+    expert: bool = True  # add the scripted expert's row (upper bound)
+    episode_timeout_s: float = 300.0  # graph mode: seconds one episode may take
+    domain_id: int | None = None  # graph mode: ROS_DOMAIN_ID (None: this process's own)
+    argv: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.out, self.models = Path(self.out), Path(self.models)
+        bad_tasks = [t for t in self.tasks if t not in TASKS]
+        bad_vars = [v for v in self.variants if v not in VARIANTS]
+        checks = {
+            "tasks": (bool(self.tasks) and not bad_tasks, f"known: {TASKS}"),
+            "variants": (bool(self.variants) and not bad_vars, f"known: {VARIANTS}"),
+            "seeds": (bool(self.seeds) and all(int(s) >= 0 for s in self.seeds), "non-negative integers"),
+            "episodes": (self.episodes >= 1, ">= 1"),
+            "disturb": (self.disturb in DISTURBANCE_LEVELS, f"one of {DISTURBANCE_LEVELS}"),
+            "max_steps": (self.max_steps >= 0, ">= 0 (0 = task default)"),
+            "workers": (self.workers >= 1, ">= 1"),
+            "mode": (self.mode in MODES, f"one of {MODES}"),
+            "episode_timeout_s": (self.episode_timeout_s > 0, "> 0"),
+            "domain_id": (self.domain_id is None or 0 <= self.domain_id <= 232, "in [0, 232] or None"),
+        }
+        for name, (ok, want) in checks.items():
+            if not ok:
+                msg = f"EvalConfig.{name} must be {want}, got {getattr(self, name)!r}"
+                raise EvalConfigError(msg)
+        if self.mode == "graph" and self.workers != 1:
+            msg = f"--graph runs one graph launch at a time: --workers must be 1, got {self.workers}"
+            raise EvalConfigError(msg)
+
+    def jobs(self) -> list[Job]:
+        """Every job of this evaluation (see records.make_jobs for the order)."""
+        return make_jobs(self.tasks, self.variants, self.seeds, self.episodes, self.expert)
+
+    def checkpoint_kinds(self) -> tuple[str, ...]:
+        """Checkpoint kinds the variants load ('full', 'ct')."""
+        kinds = {"ct" if v == "no_cycle_training" else "full" for v in self.variants}
+        return tuple(sorted(kinds))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form for config.json and results.json."""
+        return {
+            "tasks": list(self.tasks), "variants": list(self.variants), "seeds": list(self.seeds),
+            "episodes": self.episodes, "out": str(self.out), "models": str(self.models), "disturb": self.disturb,
+            "max_steps": self.max_steps, "workers": self.workers, "mode": self.mode, "expert": self.expert,
+            "episode_timeout_s": self.episode_timeout_s, "record_version": RECORD_VERSION,
+        }
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def checkpoint_hashes(models: Path, kinds: Sequence[str]) -> dict[str, str]:
+    """sha256 of each checkpoint kind the run loads (a retrained model must not be mixed into a resumed run)."""
+    from physreflect_ros.core.errors import CheckpointError
+    from physreflect_ros.graph.factory import checkpoint_path
+
+    out = {}
+    for kind in kinds:
+        try:
+            out[kind] = _sha256(checkpoint_path(models, kind))
+        except CheckpointError as exc:
+            raise EvalConfigError(str(exc)) from None
+    return out
+
+
+def fingerprint(cfg: EvalConfig, hashes: Mapping[str, str]) -> dict[str, Any]:
+    """The settings a resumed run must share with the records already in OUT."""
+    d = cfg.to_dict()
+    return {**{k: d[k] for k in FINGERPRINT_KEYS}, "checkpoints": dict(hashes)}
+
+
+def check_resume(out: Path, fp: Mapping[str, Any]) -> dict[str, Any]:
+    """Compare with OUT/config.json (ResumeError on a mismatch) and return the merged fingerprint to save."""
+    path = out / CONFIG_FILE
+    if not path.is_file():
+        if (out / EPISODES_FILE).is_file() and (out / EPISODES_FILE).stat().st_size > 0:
+            msg = f"{out / EPISODES_FILE} exists but {path} does not; cannot tell how its episodes were run"
+            raise ResumeError(msg)
+        return dict(fp)
+    try:
+        old = json.loads(path.read_text())["fingerprint"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        msg = f"{path} is not a config written by `physreflect eval`: {exc}"
+        raise ResumeError(msg) from None
+    diffs = [f"{k}: {old.get(k)!r} there, {fp[k]!r} now" for k in FINGERPRINT_KEYS if old.get(k) != fp[k]]
+    old_ck, new_ck = dict(old.get("checkpoints", {})), dict(fp["checkpoints"])
+    diffs += [f"checkpoint '{k}' changed (sha256 {old_ck[k][:12]}... there, {new_ck[k][:12]}... now)"
+              for k in sorted(set(old_ck) & set(new_ck)) if old_ck[k] != new_ck[k]]
+    if diffs:
+        msg = f"{out} holds episodes run with other settings ({'; '.join(diffs)}); use another --out"
+        raise ResumeError(msg)
+    return {**dict(fp), "checkpoints": {**old_ck, **new_ck}}
+
+
+def machine_info() -> dict[str, Any]:
+    """Where the run ran: OS, CPU, cores, Python and library versions."""
+    info: dict[str, Any] = {
+        "platform": platform.platform(), "machine": platform.machine(), "processor": platform.processor(),
+        "node": platform.node(), "cpu_count": os.cpu_count(), "python": platform.python_version(),
+    }
+    try:
+        info["cpus_usable"] = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        info["cpus_usable"] = os.cpu_count()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
+        info["cpu_model"] = model
+    except OSError:
+        pass
+    for mod in ("numpy", "torch", "mujoco"):
+        m = sys.modules.get(mod)
+        if m is not None:
+            info[mod] = getattr(m, "__version__", "")
+    return info
+
+
+def git_revision(root: Path | None = None) -> dict[str, Any]:
+    """HEAD commit and whether the tree had local changes (read-only git calls; empty outside a checkout)."""
+    import subprocess
+
+    cwd = root or Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=cwd,
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {}
+    return {"commit": head, "dirty": bool(dirty)}
+
+
+# ---------------------------------------------------------------------------------------------------
+# one episode -> one record
+
+
+class StepCollector:
+    """run_episode's sink: keeps the per-step fields of every Transition record (no arrays)."""
+
+    def __init__(self) -> None:
+        self.steps: dict[str, list[Any]] = {k: [] for k in STEP_FIELDS}
+        self.tau_e = float("nan")
+        self.tau_delta = float("nan")
+
+    def __call__(self, _topic: str, _typename: str, rec: Mapping[str, Any], _stamp: int) -> None:
+        """Take one Transition record."""
+        self.add(rec)
+
+    def add(self, rec: Mapping[str, Any]) -> None:
+        """Append one step (an in-process Transition record or the same fields of a Transition message)."""
+        s = self.steps
+        s["energy"].append(round_sig(float(rec["energy"])))
+        s["delta_norm"].append(round_sig(float(rec["delta_norm"])))
+        s["feasible"].append(int(bool(rec["feasible"])))
+        s["discrepancy"].append(int(bool(rec["discrepancy"])))
+        s["stage_advanced"].append(int(bool(rec["stage_advanced"])))
+        s["clamped"].append(int(bool(rec["clamped"])))
+        s["attempts"].append(int(rec["attempts"]))
+        s["reflection"].append(int(bool(rec["reflection_triggered"])))
+        self.tau_e, self.tau_delta = float(rec["tau_e"]), float(rec["tau_delta"])
+
+
+def build_record(job: Job, cfg_d: Mapping[str, Any], *, success: bool, failed: bool, steps: int,
+                 stage_names: Sequence[str], stages_done: Sequence[bool], resamples: int, reflections: int,
+                 collector: StepCollector, wall_s: float, decision_ms: Sequence[float] | None,
+                 instruction: str, disturbances: Sequence[str], mode: str,
+                 extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The episodes.jsonl record of one finished episode (the same fields in both modes)."""
+    st = collector.steps
+    scored = sum(1 for e in st["energy"] if e is not None)
+    above = sum(1 for e, f in zip(st["energy"], st["feasible"], strict=True) if e is not None and not f)
+    # the selector flags a step infeasible only when it selects by energy (relax/hold fallback); without
+    # selection every executed segment is "accepted", whatever its energy: above_tau_e_steps counts both alike
+    selects = False
+    if job.variant != EXPERT:
+        from physreflect_ros.core.selection import variant_config
+
+        selects = variant_config(job.variant).feasibility_selection
+    rec: dict[str, Any] = {
+        "task": job.task, "variant": job.variant, "seed": job.seed, "episode": job.episode,
+        "sim_seed": job.sim_seed, "source": job.source, "mode": mode, "disturb": cfg_d["disturb"],
+        "max_steps": cfg_d["max_steps"], "success": bool(success), "failed": bool(failed), "steps": int(steps),
+        "stage_names": list(stage_names), "stages_done": [bool(x) for x in stages_done],
+        "resamples": int(resamples), "reflections": int(reflections),
+        "discrepancies": int(sum(st["discrepancy"])),
+        "infeasible_steps": above if selects else 0,
+        "scored_steps": scored, "above_tau_e_steps": above, "clamped_steps": int(sum(st["clamped"])),
+        "tau_e": round_sig(collector.tau_e), "tau_delta": round_sig(collector.tau_delta),
+        "instruction": instruction, "disturbances": list(disturbances),
+        "wall_s": round(float(wall_s), 4),
+        "decision_ms": describe(decision_ms) if decision_ms is not None else None,
+        "per_step": st, "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "pid": os.getpid(),
+        "record_version": RECORD_VERSION,
+    }
+    if extra:
+        rec.update(extra)
+    return rec
+
+
+_CONTROLLERS: dict[tuple[str, str], Any] = {}
+
+
+def _controller(models: str, variant: str) -> Any:
+    """This process's controller of a variant, loaded on first use (cache per worker)."""
+    key = (str(models), variant)
+    if key not in _CONTROLLERS:
+        from physreflect_ros.core.controller import ExecutionConfig
+        from physreflect_ros.graph.factory import load_controller
+
+        _CONTROLLERS[key] = load_controller(models, ExecutionConfig(variant=variant))
+    return _CONTROLLERS[key]
+
+
+def run_job(job: Job, cfg_d: Mapping[str, Any]) -> dict[str, Any]:
+    """Run one job in this process and return its record."""
+    from physreflect_ros.graph.episode import run_episode
+
+    ctrl = None if job.variant == EXPERT else _controller(cfg_d["models"], job.variant)
+    col = StepCollector()
+    res = run_episode(job.task, job.sim_seed, source=job.source, controller=ctrl, disturbances=cfg_d["disturb"],
+                      episode_id=job.episode, max_steps=cfg_d["max_steps"] or None, sink=col,
+                      record_sim_state=False)
+    disturbances = [f"{e['kind']}@{e['step']}" for e in res.events if e.get("kind") != "stage"]
+    rec = build_record(
+        job, cfg_d, success=res.success, failed=res.failed, steps=res.steps, stage_names=res.stage_names,
+        stages_done=res.stages_done, resamples=res.resamples, reflections=res.reflections, collector=col,
+        wall_s=res.wall_s, decision_ms=res.decision_ms, instruction=res.instruction, disturbances=disturbances,
+        mode="in_process",
+    )
+    # cross-check with the runner's own counters: a mismatch means the per-step view lost steps
+    if len(col.steps["energy"]) != res.steps or rec["discrepancies"] != res.discrepancies:
+        msg = (f"{job.key}: collected {len(col.steps['energy'])} steps / {rec['discrepancies']} discrepancies, "
+               f"the runner counted {res.steps} / {res.discrepancies}")
+        raise EvalError(msg)
+    return rec
+
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _worker_init() -> None:
+    # one intra-op thread per worker, so W workers use W cores and every worker computes what a single
+    # process computes (the BLAS pools were sized from the environment the pool was spawned with)
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _worker_run(args: tuple[Job, dict[str, Any]]) -> dict[str, Any]:
+    job, cfg_d = args
+    try:
+        return run_job(job, cfg_d)
+    except Exception as exc:
+        # the traceback of a spawned worker does not reach the parent: name the job in the message
+        import traceback
+
+        msg = f"job {job.key} (sim seed {job.sim_seed}) failed: {exc}\n{traceback.format_exc()}"
+        raise EvalError(msg) from None
+
+
+# ---------------------------------------------------------------------------------------------------
+# the whole run
+
+
+@dataclass
+class RunOutcome:
+    """What run_eval did."""
+
+    records: list[dict[str, Any]]  # every record of the requested jobs, in job order
+    n_jobs: int
+    n_skipped: int  # already in episodes.jsonl
+    n_run: int
+    wall_s: float
+    interrupted: bool = False
+    repaired_bytes: int = 0
+    bad_lines: int = 0
+
+
+def _progress(total: int, initial: int, enabled: bool, desc: str) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="ep", disable=not enabled, dynamic_ncols=True,
+                smoothing=0.05, file=sys.stderr)
+
+
+def run_eval(cfg: EvalConfig, *, progress: bool = True, log: Log | None = None) -> RunOutcome:
+    """Run the jobs missing from OUT/episodes.jsonl and return every requested record."""
+    say = log or (lambda _m: None)
+    t0 = time.perf_counter()
+    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    fp = check_resume(cfg.out, fingerprint(cfg, checkpoint_hashes(cfg.models, cfg.checkpoint_kinds())))
+    (cfg.out / CONFIG_FILE).write_text(json.dumps({"fingerprint": fp, "last_config": cfg.to_dict(),
+                                                   "argv": cfg.argv}, indent=2) + "\n")
+    jobs = cfg.jobs()
+    log_path = cfg.out / EPISODES_FILE
+    cfg_d = cfg.to_dict()
+    n_run, n_skip, interrupted, repaired = 0, 0, False, 0
+    bar = None
+    try:
+        with EpisodeLog(log_path) as elog:
+            # read after the tail repair: a record cut before its newline is dropped there, so it must run again
+            repaired = elog.repaired_bytes
+            if repaired:
+                say(f"[eval] removed a torn last line ({repaired} bytes) from {log_path}")
+            todo = missing(jobs, (record_key(r) for r in read_episodes(log_path).records))
+            n_skip = len(jobs) - len(todo)
+            if n_skip:
+                say(f"[eval] resuming: {n_skip} of {len(jobs)} episodes are in {log_path}; running {len(todo)}")
+            bar = _progress(len(jobs), n_skip, progress, f"eval {cfg.mode}")
+
+            def emit(rec: dict[str, Any]) -> None:
+                nonlocal n_run
+                elog.append(rec)
+                n_run += 1
+                if bar is not None:
+                    bar.set_postfix_str(f"{rec['task']}/{rec['variant']}", refresh=False)
+                    bar.update(1)
+
+            if cfg.mode == "graph":
+                from physreflect_ros.eval.graph_mode import run_graph_jobs
+
+                run_graph_jobs(todo, cfg, emit, say)
+            elif cfg.workers == 1 or len(todo) <= 1:
+                for job in todo:
+                    emit(run_job(job, cfg_d))
+            else:
+                ctx = mp.get_context("spawn")
+                # children read these when numpy/torch start: set before spawning, restored afterwards
+                saved = {k: os.environ.get(k) for k in THREAD_VARS}
+                os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
+                try:
+                    pool = ctx.Pool(min(cfg.workers, len(todo)), initializer=_worker_init)
+                finally:
+                    for k, v in saved.items():
+                        if v is None:
+                            os.environ.pop(k, None)
+                        else:
+                            os.environ[k] = v
+                with pool:
+                    for rec in pool.imap_unordered(_worker_run, [(j, cfg_d) for j in todo], chunksize=1):
+                        emit(rec)
+    except KeyboardInterrupt:
+        interrupted = True
+        say(f"[eval] interrupted after {n_run} new episodes; rerun the same command to resume")
+    finally:
+        if bar is not None:
+            bar.close()
+        wall = time.perf_counter() - t0
+        with (cfg.out / SESSIONS_FILE).open("a", encoding="utf-8") as f:
+            f.write(json.dumps({"started": started, "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                                "wall_s": round(wall, 2), "jobs": len(jobs), "skipped": n_skip, "run": n_run,
+                                "workers": cfg.workers, "mode": cfg.mode, "interrupted": interrupted,
+                                "argv": cfg.argv}) + "\n")
+    contents = read_episodes(log_path)
+    by_key = {record_key(r): r for r in contents.records}
+    records = [by_key[j.key] for j in jobs if j.key in by_key]
+    return RunOutcome(records, len(jobs), n_skip, n_run, time.perf_counter() - t0, interrupted, repaired,
+                      contents.bad_lines)
+
+
+def load_records(cfg: EvalConfig) -> list[dict[str, Any]]:
+    """The records of cfg's jobs that OUT/episodes.jsonl holds, in job order (for --report-only)."""
+    contents = read_episodes(cfg.out / EPISODES_FILE)
+    by_key = {record_key(r): r for r in contents.records}
+    return [by_key[j.key] for j in cfg.jobs() if j.key in by_key]
+
+
+def sessions(out: Path) -> list[dict[str, Any]]:
+    """Every session logged in OUT/sessions.jsonl (torn lines skipped)."""
+    path = out / SESSIONS_FILE
+    rows = []
+    if path.is_file():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return rows
