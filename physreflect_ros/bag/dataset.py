@@ -28,7 +28,7 @@ from physreflect_ros.bag.errors import BagError
 from physreflect_ros.bag.reader import ReadReport, iter_messages
 from physreflect_ros.core.errors import DatasetError
 from physreflect_ros.core.state_spec import StateSpec
-from physreflect_ros.core.training import TransitionDataset
+from physreflect_ros.core.training import TransitionDataset, concat
 from physreflect_ros.graph.records import TRANSITION_TOPIC, TRANSITION_TYPE
 
 
@@ -166,6 +166,7 @@ def _load(
     d = spec.dim
     rows_s: list[np.ndarray] = []
     rows_a: list[np.ndarray] = []
+    rows_lab: list[np.ndarray] = []
     rows_sn: list[np.ndarray] = []
     rows_ep: list[int] = []
     rows_step: list[int] = []
@@ -205,6 +206,7 @@ def _load(
                     (
                         s,
                         np.asarray(rec["actions"], np.float32)[:7],
+                        np.asarray(rec["commanded_actions"], np.float32)[:7],
                         sn,
                         int(rec["step_id"]),
                         str(rec["instruction"]),
@@ -228,9 +230,10 @@ def _load(
                 EpisodeInfo(new_id, str(bag), eid, ep["task"], ep["source"], len(ep["rows"]), ep["success"],
                             br.error is not None)
             )
-            for s, a, sn, step, instr, sim in sorted(ep["rows"], key=lambda r: r[3]):
+            for s, a, lab, sn, step, instr, sim in sorted(ep["rows"], key=lambda r: r[4]):
                 rows_s.append(s)
                 rows_a.append(a)
+                rows_lab.append(lab if lab.shape == a.shape else a)
                 rows_sn.append(sn)
                 rows_ep.append(new_id)
                 rows_step.append(step)
@@ -249,6 +252,7 @@ def _load(
         np.asarray(rows_step),
         np.asarray(rows_instr),
         tuple(instr_index),
+        labels=np.stack(rows_lab),
     )
     return ds, rep, rows_sim
 
@@ -287,32 +291,3 @@ def load_dataset(
         msg = "no dataset paths given"
         raise DatasetError(msg)
     return concat(parts), out_spec
-
-
-def concat(parts: Sequence[TransitionDataset]) -> TransitionDataset:
-    """Concatenate datasets: episode ids offset so they stay distinct, instructions merged."""
-    if len(parts) == 1:
-        return parts[0]
-    instr: dict[str, int] = {}
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("s", "a", "sn", "ep", "st", "ii")}
-    offset = 0
-    for p in parts:
-        remap = np.asarray([instr.setdefault(t, len(instr)) for t in p.instructions], dtype=np.int64)
-        ids = p.instruction_ids if p.instruction_ids is not None else np.zeros(len(p), dtype=np.int64)
-        _, ep = np.unique(p.episode_ids, return_inverse=True)
-        cols["s"].append(p.states)
-        cols["a"].append(p.actions)
-        cols["sn"].append(p.next_states)
-        cols["ep"].append(ep.reshape(-1) + offset)
-        cols["st"].append(p.step_ids)
-        cols["ii"].append(remap[ids])
-        offset += int(ep.max()) + 1 if len(p) else 0
-    return TransitionDataset(
-        np.concatenate(cols["s"]),
-        np.concatenate(cols["a"]),
-        np.concatenate(cols["sn"]),
-        np.concatenate(cols["ep"]),
-        np.concatenate(cols["st"]),
-        np.concatenate(cols["ii"]),
-        tuple(instr),
-    )

@@ -8,6 +8,9 @@ the graph records. One bag folder per task: OUT/<task>/ (rosbag2 MCAP + metadata
   --kind mix  a fixed rotation of sources per episode (D_mix):
               without --policy: expert, noisy_expert, noisy_expert (1/3 expert, 2/3 noisy)
               with --policy MODEL_DIR: expert, noisy_expert, policy (the policy variant 'base')
+  --kind dart the clean expert's actions recorded as commanded, executed with injected correlated
+              noise (DART): the built-in policy learns from these labels how the expert corrects
+              the deviations a cloned policy makes (`train phase1 --dart DIR`)
 
 Seeds: episode e of task T uses sim seed SeedSequence([seed, crc32(T), e, kind code]) (kind code 0
 for hq, 1 for mix), so hq and mix never share a scene and every episode is reproducible alone.
@@ -33,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 TASK_IDS = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")
-KIND_CODE = {"hq": 0, "mix": 1, "eval": 2}
+KIND_CODE = {"hq": 0, "mix": 1, "eval": 2, "dart": 3}
 MIX_ROTATION = ("expert", "noisy_expert", "noisy_expert")
 MIX_ROTATION_POLICY = ("expert", "noisy_expert", "policy")
 EPISODE_ID_STRIDE = 100_000
@@ -51,6 +54,8 @@ def episode_source(kind: str, episode: int, with_policy: bool) -> str:
     """Which actor runs episode e of a dataset kind."""
     if kind == "hq":
         return "expert"
+    if kind == "dart":
+        return "dart"
     rot = MIX_ROTATION_POLICY if with_policy else MIX_ROTATION
     return rot[episode % len(rot)]
 
@@ -65,8 +70,11 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--task", default="all", help=f"one of {', '.join(TASK_IDS)} or 'all' (default)")
     p.add_argument(
-        "--kind", choices=("hq", "mix"), default="hq", help="hq: expert only; mix: expert + noisy (+ policy)"
+        "--kind", choices=("hq", "mix", "dart"), default="hq",
+        help="hq: expert only; mix: expert + noisy (+ policy); dart: expert labels executed with noise",
     )
+    p.add_argument("--dart-scale", type=float, default=1.0,
+                   help="DART noise scale (1.0 = 8 mm / 0.03 rad stationary std per axis; default 1.0)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per task (default 20)")
     p.add_argument("--out", type=Path, required=True, help="output folder; one bag folder per task inside")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
@@ -89,6 +97,7 @@ def collect(
     disturbances: str = "none",
     record_sim_state: bool = True,
     progress: bool = True,
+    dart_scale: float = 1.0,
 ) -> dict[str, dict[str, Any]]:
     """Collect `episodes` per task into out/<task>/; returns per-task counts and success rates."""
     from tqdm import tqdm
@@ -116,7 +125,7 @@ def collect(
         t0 = time.perf_counter()
         with BagWriter(bag_dir) as writer:
             writer.set_custom("physreflect.collect", json.dumps({"task": task, "kind": kind, "seed": seed,
-                                                                  "episodes": episodes}))
+                                                                  "episodes": episodes, "dart_scale": dart_scale}))
             for e in range(episodes):
                 src = episode_source(kind, e, controller is not None)
                 res = run_episode(
@@ -128,6 +137,7 @@ def collect(
                     episode_id=ti * EPISODE_ID_STRIDE + e,
                     sink=writer.write_plain,
                     record_sim_state=record_sim_state,
+                    dart_scale=dart_scale,
                 )
                 per_src.setdefault(src, []).append(int(res.success))
                 steps += res.steps
@@ -158,6 +168,9 @@ def _collect(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         print("error: --episodes must be >= 1", file=sys.stderr)
         return 2
+    if not 0.0 <= args.dart_scale <= 10.0:
+        print(f"error: --dart-scale must be in [0, 10], got {args.dart_scale}", file=sys.stderr)
+        return 2
     if args.policy is not None and args.kind != "mix":
         print("error: --policy only applies to --kind mix", file=sys.stderr)
         return 2
@@ -165,6 +178,7 @@ def _collect(args: argparse.Namespace) -> int:
         summary = collect(
             tasks, args.kind, args.episodes, args.out, seed=args.seed, policy_dir=args.policy,
             disturbances=args.disturbances, record_sim_state=not args.no_sim_state, progress=not args.no_progress,
+            dart_scale=args.dart_scale,
         )
     except (FileExistsError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -35,6 +35,8 @@ def register(subparsers: Any) -> None:
     )
     ph.add_argument("--mix", required=True, nargs="+", type=Path, help="D_mix: bags and/or .npz files")
     ph.add_argument("--hq", nargs="+", type=Path, default=None, help="D_hq: bags and/or .npz (default: D_mix)")
+    ph.add_argument("--dart", nargs="+", type=Path, default=None,
+                    help="DART bags (collect --kind dart): extra policy data, the expert's labels on noisy executions")
     ph.add_argument("--config", type=Path, default=None, help="YAML with Phase1Config keys (optionally under 'phase1')")
     ph.add_argument(
         "--out", required=True, type=Path, help="output directory (checkpoint.pt, metrics.json, loss_curves.png)"
@@ -145,9 +147,15 @@ def _phase1(args: argparse.Namespace) -> int:
         if spec is None:
             print("error: the dataset carries no StateSpec; pass --state-spec", file=sys.stderr)
             return 2
+        dart = None
+        if args.dart is not None:
+            rep_dart = LoadReport()
+            dart, spec = load_dataset(args.dart, spec, successful_only=True, report=rep_dart)
+            for line in rep_dart.lines():
+                print(f"D_dart {line}")
         print(f"D_mix: {len(mix)} transitions, {len(np.unique(mix.episode_ids))} episodes; "
-              f"D_hq: {len(hq) if hq is not None else 'D_mix'}")
-        res = train_phase1(cfg, mix, hq, spec, args.out, progress=not args.no_progress, log=print)
+              f"D_hq: {len(hq) if hq is not None else 'D_mix'}; D_dart: {len(dart) if dart is not None else 0}")
+        res = train_phase1(cfg, mix, hq, spec, args.out, progress=not args.no_progress, log=print, d_dart=dart)
         train_s = time.perf_counter() - t0
         hq_bags = [p for p in (args.hq or []) if not str(p).endswith(".npz")]
         if hq_bags and len(hq_bags) == len(args.hq) and not args.no_eval_set:

@@ -43,6 +43,9 @@ class TransitionDataset:
     instruction_ids: np.ndarray | None = None  # (N,) index into instructions; None = all 0
     instructions: tuple[str, ...] = ("",)
     feasible: np.ndarray | None = None  # (N,) bool label, optional (evaluation only)
+    # (N,A) the action the actor *commanded* at each step, the policy's imitation target; None = actions.
+    # They differ for DART data, whose executed (applied) actions carry injected noise.
+    labels: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.states = np.ascontiguousarray(self.states, dtype=np.float32)
@@ -81,8 +84,13 @@ class TransitionDataset:
             if self.feasible.shape[0] != n:
                 msg = f"feasible must have {n} entries, got {self.feasible.shape[0]}"
                 raise DatasetError(msg)
-        for name in ("states", "actions", "next_states"):
-            if not np.all(np.isfinite(getattr(self, name))):
+        if self.labels is not None:
+            self.labels = np.ascontiguousarray(self.labels, dtype=np.float32)
+            if self.labels.shape != self.actions.shape:
+                msg = f"labels must have the shape of actions {self.actions.shape}, got {self.labels.shape}"
+                raise DatasetError(msg)
+        for name in ("states", "actions", "next_states", "labels"):
+            if getattr(self, name) is not None and not np.all(np.isfinite(getattr(self, name))):
                 msg = f"{name} contains NaN/inf"
                 raise DatasetError(msg)
 
@@ -120,6 +128,16 @@ class TransitionDataset:
         idx = st[:, None] + np.arange(horizon)[None]
         return self.states[st], self.actions[idx], self.instruction_ids[st]  # type: ignore[index]
 
+    def label_segments(
+        self, horizon: int, starts: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Like segments, with the commanded actions (the policy's targets) instead of the executed ones."""
+        s0, segs, iid = self.segments(horizon, starts)
+        if self.labels is None:
+            return s0, segs, iid
+        st = self.segment_starts(horizon) if starts is None else np.asarray(starts, dtype=np.int64)
+        return s0, self.labels[st[:, None] + np.arange(horizon)[None]], iid
+
     def instruction_strings(self, ids: np.ndarray) -> list[str]:
         """Instruction text of instruction ids."""
         return [self.instructions[int(i)] for i in ids]
@@ -139,6 +157,7 @@ class TransitionDataset:
             ids[r],
             self.instructions,
             None if self.feasible is None else self.feasible[r],
+            None if self.labels is None else self.labels[r],
         )
 
     def split_episodes(self, fraction: float, seed: int = 0) -> tuple[TransitionDataset, TransitionDataset]:
@@ -166,6 +185,8 @@ class TransitionDataset:
         }
         if self.feasible is not None:
             arrays["feasible"] = self.feasible
+        if self.labels is not None:
+            arrays["labels"] = self.labels
         if spec is not None:
             arrays["state_spec_json"] = np.asarray(json.dumps(spec.to_dict()))
         np.savez_compressed(path, **arrays)
@@ -188,8 +209,40 @@ class TransitionDataset:
                 z.get("instruction_ids"),
                 tuple(z["instructions"].tolist()) if "instructions" in z else ("",),
                 z.get("feasible"),
+                z.get("labels"),
             )
         return ds, spec
+
+
+def concat(parts: Sequence[TransitionDataset]) -> TransitionDataset:
+    """Concatenate datasets: episode ids offset so they stay distinct, instructions merged."""
+    if len(parts) == 1:
+        return parts[0]
+    instr: dict[str, int] = {}
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("s", "a", "sn", "ep", "st", "ii", "lab")}
+    offset = 0
+    for p in parts:
+        remap = np.asarray([instr.setdefault(t, len(instr)) for t in p.instructions], dtype=np.int64)
+        ids = p.instruction_ids if p.instruction_ids is not None else np.zeros(len(p), dtype=np.int64)
+        _, ep = np.unique(p.episode_ids, return_inverse=True)
+        cols["s"].append(p.states)
+        cols["a"].append(p.actions)
+        cols["lab"].append(p.labels if p.labels is not None else p.actions)
+        cols["sn"].append(p.next_states)
+        cols["ep"].append(ep.reshape(-1) + offset)
+        cols["st"].append(p.step_ids)
+        cols["ii"].append(remap[ids])
+        offset += int(ep.max()) + 1 if len(p) else 0
+    return TransitionDataset(
+        np.concatenate(cols["s"]),
+        np.concatenate(cols["a"]),
+        np.concatenate(cols["sn"]),
+        np.concatenate(cols["ep"]),
+        np.concatenate(cols["st"]),
+        np.concatenate(cols["ii"]),
+        tuple(instr),
+        labels=np.concatenate(cols["lab"]),
+    )
 
 
 # ---------------------------------------------------------------------------------------- config
@@ -385,6 +438,7 @@ def train_phase1(
     *,
     progress: bool = True,
     log: Callable[[str], None] | None = None,
+    d_dart: TransitionDataset | None = None,
 ) -> Phase1Result:
     """Run stages (a) joint, (b) refine, (c) align, then calibrate tau_E / tau_delta and save a checkpoint."""
     from physreflect_ros.core.calibration import calibrate_tau_delta, calibrate_tau_e, one_step_discrepancies
@@ -424,6 +478,12 @@ def train_phase1(
         raise ConfigError(msg)
     ignored = tuple(names.index(f) for f in config.policy_ignored_fields)
     pol_data = hq_train if config.policy_data == "hq" else d_mix
+    if d_dart is not None:
+        if d_dart.state_dim != spec.dim or d_dart.action_dim != d_mix.action_dim:
+            msg = f"D_dart dims ({d_dart.state_dim},{d_dart.action_dim}) differ from the StateSpec/D_mix"
+            raise DatasetError(msg)
+        # DART episodes add the expert's corrections of noisy executions to the policy's data
+        pol_data = concat([pol_data, d_dart])
     pol_starts = pol_data.segment_starts(config.horizon)
     if pol_starts.size == 0:
         msg = f"the policy's data ({config.policy_data}) has no {config.horizon}-step segments"
@@ -544,7 +604,7 @@ def train_phase1(
                 if stage != "refine":
                     pdata, pstarts = (pol_data, pol_starts) if stage == "joint" else (data, starts)
                     seg_rows = pstarts[rng.integers(0, pstarts.size, size=bs)]
-                    s0, segs, iid = pdata.segments(config.horizon, seg_rows)
+                    s0, segs, iid = pdata.label_segments(config.horizon, seg_rows)
                     instr = pdata.instruction_strings(iid)
                     st0 = to_t(s0)
                     terms["policy"] = policy.nll(st0, instr, to_t(segs)).mean() / (config.horizon * a_dim)

@@ -25,7 +25,10 @@ from physreflect_ros.graph.records import TRANSITION_TOPIC, TRANSITION_TYPE, tra
 
 # sink(topic, typename, plain, stamp_ns)
 Sink = Callable[[str, str, dict[str, Any], int], None]
-SOURCES = ("policy", "expert", "noisy_expert")
+# expert: the clean scripted expert; noisy_expert: its actions perturbed (and recorded perturbed);
+# dart: the clean expert's action is recorded as commanded but executed with injected correlated
+# noise (sim.tasks.base.DartNoise), so the labels show how the expert corrects deviations
+SOURCES = ("policy", "expert", "noisy_expert", "dart")
 
 
 @dataclass
@@ -81,6 +84,7 @@ def run_episode(
     record_sim_state: bool = True,
     expert_rng: np.random.Generator | None = None,
     mjcf_path: str | None = None,
+    dart_scale: float = 1.0,
 ) -> EpisodeResult:
     """Run one episode in-process and return its result; each step's Transition goes to `sink`."""
     from physreflect_ros.sim.env import make_env
@@ -95,9 +99,14 @@ def run_episode(
     env = make_env(task, seed, disturbances, mjcf_path)
     env.reset()
     expert = None
+    dart = None
     if source != "policy":
         rng = expert_rng if expert_rng is not None else np.random.default_rng(seed)
         expert = env.expert(rng=rng, noisy=source == "noisy_expert")
+        if source == "dart":
+            from physreflect_ros.sim.tasks.base import DartNoise
+
+            dart = DartNoise(rng, dart_scale)
     variant = controller.config.variant if controller is not None else "expert"
     if controller is not None:
         controller.start_episode(seed, env.instruction)
@@ -127,11 +136,14 @@ def run_episode(
             # float32 like every action that crosses a topic, so a replay executes the same numbers
             commanded = np.asarray(expert.act(env), dtype=np.float32)[None]  # type: ignore[union-attr]
             instruction, token = env.instruction, ""
+        executed = commanded
+        if dart is not None:
+            executed = np.asarray(dart.perturb(commanded[0]), dtype=np.float32)[None]
         res.decision_ms.append((time.perf_counter() - td) * 1e3)
         applied, clamped = [], False
         stage_before = env.completed
         out = None
-        for a in commanded:
+        for a in executed:
             out = env.step(a.astype(np.float64))
             applied.append(np.asarray(out.info["action_applied"], dtype=np.float32))
             clamped |= bool(out.clamped)

@@ -226,6 +226,37 @@ class ExpertNoise:
         return a
 
 
+class DartNoise:
+    """Injected execution noise for DART data collection (Laskey et al., 2017).
+
+    The clean expert chooses every action from the state it actually reaches; the arm executes
+    that action plus temporally correlated noise. Recording the clean action as the label gives a
+    behaviour-cloned policy examples of *correcting* the deviations it will make itself, which the
+    clean expert's data never shows (its errors are always near zero). The noise is an
+    Ornstein-Uhlenbeck process per position/rotation axis (correlation `rho` per step), so
+    deviations build up over several steps the way a policy's do; the gripper is never perturbed.
+    """
+
+    def __init__(self, rng: np.random.Generator, scale: float = 1.0, rho: float = 0.8) -> None:
+        if not 0.0 <= rho < 1.0 or scale < 0:
+            msg = f"DartNoise needs 0 <= rho < 1 and scale >= 0, got rho={rho}, scale={scale}"
+            raise ValueError(msg)
+        self.rng = rng
+        self.scale = float(scale)
+        self.rho = float(rho)
+        self._state = np.zeros(6)
+        # stationary std per axis: 8 mm per step in position, 0.03 rad in rotation (at scale 1)
+        self._sigma = np.array([0.008, 0.008, 0.008, 0.03, 0.03, 0.03]) * self.scale
+
+    def perturb(self, action: Action) -> Action:
+        """The action the arm executes: the clean action plus the current noise (gripper unchanged)."""
+        innov = self.rng.standard_normal(6) * self._sigma * np.sqrt(1.0 - self.rho**2)
+        self._state = self.rho * self._state + innov
+        a = np.asarray(action, dtype=np.float64).copy()
+        a[:6] += self._state
+        return a
+
+
 def move_action(
     env: Env, target: Vec, grip: float, *, yaw: float = 0.0, speed: float = 0.035, noise: ExpertNoise | None = None
 ) -> Action:
