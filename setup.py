@@ -22,6 +22,7 @@ NODES = tuple(
         "arm_driver",
         "recorder",
         "episode_manager",
+        "trajectory_bridge",
     )
     if (_HERE / PACKAGE / "nodes" / f"{n}.py").is_file()
 )

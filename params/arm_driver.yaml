@@ -17,5 +17,13 @@ arm_driver:
     camera_size: 128
     # put the simulator state before each step into StepReport (replay)
     record_sim_state: true
+    # command interface: native (ActionSegment to the simulator's controller) or trajectory (JointTrajectory in, joint_states + wrench out, as a real robot behind trajectory_bridge) (one of: native, trajectory)
+    interface: "native"
+    # interface trajectory: JointTrajectory command topic
+    trajectory_topic: "arm_controller/joint_trajectory"
+    # interface trajectory: gripper command topic (std_msgs/Float64MultiArray, data[0] = finger position in m, 0 closed .. 0.04 open)
+    gripper_topic: "gripper_controller/commands"
+    # interface trajectory: how long an episode start waits for a trajectory publisher before it is rejected (s) [0.0, 600.0]
+    bridge_wait_s: 30.0
     # configure and activate on start (no lifecycle manager needed)
     autostart: true

@@ -11,6 +11,10 @@ from typing import Any
 
 TASKS = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")
 VARIANTS = ("base", "no_reflection", "no_feasibility", "no_cycle_training", "full")
+# = policies.remote.config.BACKENDS (a test keeps them equal; not imported, so --help stays fast)
+POLICIES = ("builtin", "openvla", "openvla_oft", "http")
+CAMERA_RATE_HZ = 10.0
+CAMERA_SIZE = 256  # = policy_sampler image_size default, so the sampler sends frames without resampling
 
 
 def add_graph_arguments(p: argparse.ArgumentParser) -> None:
@@ -25,6 +29,38 @@ def add_graph_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-dir", type=Path, default=None, help="node logs (default: <bag>.logs or logs/<time>)")
     p.add_argument("--on-death", choices=("stop", "restart", "ignore"), default="stop",
                    help="what to do when a node dies (default stop)")
+    p.add_argument("--bridge", nargs="?", const="sim", choices=("sim", "robot"), default=None,
+                   help="through trajectory_bridge: sim = the simulated arm behind it, robot = a real arm's driver")
+    p.add_argument("--policy", choices=POLICIES, default=None,
+                   help="policy backend of policy_sampler (default: its params file, builtin); a server backend "
+                        "turns the arm driver's overhead camera on")
+    p.add_argument("--policy-url", default=None,
+                   help="policy server base URL, e.g. http://127.0.0.1:8000 (keep it on loopback; "
+                        "SSH-tunnel a GPU host)")
+    p.add_argument("--camera-rate", type=float, default=None,
+                   help=f"overhead camera rate (Hz) when a server backend needs images (default {CAMERA_RATE_HZ})")
+
+
+def policy_overrides(policy: str | None, url: str | None,
+                     camera_rate_hz: float | None = None) -> dict[str, dict[str, Any]]:
+    """graph_specs overrides for --policy/--policy-url: the sampler's backend, and the camera it needs."""
+    sampler: dict[str, Any] = {}
+    if policy:
+        sampler["policy_backend"] = policy
+    if url:
+        sampler["policy_url"] = url
+    out: dict[str, dict[str, Any]] = {"policy_sampler": sampler} if sampler else {}
+    if policy and policy != "builtin":
+        # VLA servers see the scene through the overhead camera, rendered at the size the sampler sends
+        rate = CAMERA_RATE_HZ if camera_rate_hz is None else float(camera_rate_hz)
+        out["arm_driver"] = {"camera_rate_hz": rate, "camera_size": CAMERA_SIZE}
+    return out
+
+
+def policy_args(args: argparse.Namespace) -> tuple[str | None, str | None, float | None]:
+    """(--policy, --policy-url, --camera-rate) of parsed arguments, None where absent."""
+    # getattr: callers that build their own Namespace (demo) predate these options
+    return getattr(args, "policy", None), getattr(args, "policy_url", None), getattr(args, "camera_rate", None)
 
 
 def register(subparsers: Any) -> None:
@@ -60,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
     bag.parent.mkdir(parents=True, exist_ok=True)
     log_dir = args.log_dir or bag.with_name(bag.name + ".logs")
     specs = graph_specs(task=args.task, variant=args.variant, models_dir=args.models, bag_path=bag,
-                        disturbances=args.disturb, extra_params_files=args.params)
+                        disturbances=args.disturb, extra_params_files=args.params,
+                        overrides=policy_overrides(*policy_args(args)), bridge=getattr(args, "bridge", None))
     launcher = Launcher(specs, log_dir=log_dir, domain_id=args.domain_id, on_death=args.on_death)
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
     say(f"[run] graph of {len(specs)} nodes, ROS_DOMAIN_ID={launcher.domain_id}, logs in {log_dir}")

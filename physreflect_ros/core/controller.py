@@ -15,6 +15,7 @@ the same transitions.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -148,11 +149,15 @@ class Controller:
             sample_seed(self.episode_seed, step, attempt),
         )
 
-    def sample(self, state: np.ndarray, req: SampleRequest) -> np.ndarray:
-        """K candidate segments (K,H,7) for the request (deterministic given req.seed)."""
+    def sample(
+        self, state: np.ndarray, req: SampleRequest, images: Mapping[str, np.ndarray] | None = None
+    ) -> np.ndarray:
+        """K candidate segments (K,H,7) for the request (deterministic given req.seed and the images)."""
         rng = np.random.default_rng(req.seed)
+        # images only when there are some: policies written before the camera path need not take them
+        extra = {"images": images} if images is not None else {}
         out = self.policy.sample(
-            state, req.instruction, k=req.k, horizon=req.horizon, temperature=req.temperature, rng=rng
+            state, req.instruction, k=req.k, horizon=req.horizon, temperature=req.temperature, rng=rng, **extra
         )
         return np.asarray(out, dtype=np.float32)
 

@@ -10,6 +10,9 @@ from physreflect_ros.graph.launcher import NodeSpec
 
 NODES = ("recorder", "arm_driver", "perception_state", "policy_sampler", "feasibility_scorer", "reflector")
 DECISION_NODES = ("policy_sampler", "feasibility_scorer", "reflector")
+# how the arm is reached: sim = the simulated arm_driver behind trajectory_bridge (the real-robot
+# path, end to end in simulation); robot = trajectory_bridge alone, talking to a robot's own driver
+BRIDGE_MODES = ("sim", "robot")
 
 
 def default_params_dir() -> Path:
@@ -33,11 +36,25 @@ def graph_specs(
     overrides: Mapping[str, Mapping[str, Any]] | None = None,
     params_dir: Path | None = None,
     record: bool = True,
+    bridge: str | bool | None = None,
 ) -> list[NodeSpec]:
-    """NodeSpecs for every node: params/<node>.yaml, then extra files, then these overrides."""
+    """NodeSpecs for every node: params/<node>.yaml, then extra files, then these overrides.
+
+    bridge: None/False = arm_driver takes ActionSegments itself; "sim" (or True) = arm_driver with
+    interface trajectory behind trajectory_bridge; "robot" = trajectory_bridge instead of arm_driver.
+    """
+    mode = "sim" if bridge is True else (bridge or None)
+    if mode is not None and mode not in BRIDGE_MODES:
+        msg = f"bridge must be one of {list(BRIDGE_MODES)} (or True/None), got {bridge!r}"
+        raise ValueError(msg)
+    names: list[str] = list(NODES)
+    if mode == "robot":
+        names[names.index("arm_driver")] = "trajectory_bridge"
+    elif mode == "sim":
+        names.insert(names.index("arm_driver") + 1, "trajectory_bridge")
     pdir = params_dir or default_params_dir()
     specs = []
-    for name in NODES:
+    for name in names:
         if name == "recorder" and not record:
             continue
         files = [pdir / f"{name}.yaml"] if (pdir / f"{name}.yaml").is_file() else []
@@ -48,6 +65,12 @@ def graph_specs(
                 params["task"] = task
             if disturbances:
                 params["disturbances"] = disturbances
+            if mode == "sim":
+                params["interface"] = "trajectory"
+        if name == "trajectory_bridge":
+            params["episode_manager"] = "external" if mode == "sim" else "bridge"
+            if task and mode == "robot":
+                params["task"] = task
         if name in DECISION_NODES:
             if variant:
                 params["variant"] = variant

@@ -10,6 +10,17 @@ Publishes (documented rates):
   physreflect/episode_status (EpisodeStatus, latched) at start, stage changes, holds and the end
 Accepts physreflect/action_segment (ActionSegment) and physreflect/episode_command (EpisodeCommand).
 
+Two command interfaces (parameter `interface`):
+  native      the ActionSegment's Cartesian deltas go to the simulator's own differential-IK controller.
+  trajectory  the arm behaves like a ros2_control robot behind our trajectory_bridge (docs/robot_contract.md):
+              joint_states carries the finger joints too, wrist_wrench is the raw sensor-frame reading,
+              and the arm moves only along trajectory_msgs/JointTrajectory on `trajectory_topic` (one
+              point per 0.1 s control period, tracked by the joint position servos) and the gripper
+              along the finger joint in it or std_msgs/Float64MultiArray on `gripper_topic`. Episode
+              management stays here: reset, seeds, success, ArmObservation, StepReport, EpisodeStatus.
+              The ActionSegment only tells which decision step a trajectory executes (and what was
+              commanded, for the StepReport); the world stays paused until both have arrived.
+
 Safety like a real driver: a command with NaN/inf, the wrong size, actions outside the action
 bounds, or for an unknown episode/step is rejected with a logged reason and counted, never
 executed; limits are enforced by the controller (clamps reported in StepReport); when no valid
@@ -27,6 +38,8 @@ import numpy as np
 from geometry_msgs.msg import Pose, PoseArray, WrenchStamped
 from physreflect_msgs.msg import ActionSegment, ArmObservation, EpisodeCommand, EpisodeStatus, StepReport
 from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
 
 from physreflect_ros.graph.records import diagnostics_arrays
 from physreflect_ros.msgconv import as_array
@@ -44,10 +57,23 @@ from physreflect_ros.nodes.common import (
     stamp_now,
     subscribe,
 )
+from physreflect_ros.robot.contract import (
+    ARM_JOINT_NAMES,
+    CONTROL_PERIOD_S,
+    FINGER_JOINT_NAMES,
+    GRIPPER_TOPIC,
+    TRAJECTORY_TOPIC,
+    gripper_command,
+)
+from physreflect_ros.robot.segments import ACTION_LIMIT, check_segment
+from physreflect_ros.sim.physics import FINGER_JOINTS
 
-# action bounds a command must respect (m, rad, gripper); the controller clamps tighter limits itself
-ACTION_LIMIT = np.array([0.2, 0.2, 0.2, 1.0, 1.0, 1.0], dtype=np.float64)
-JOINT_NAMES = [f"panda_joint{i}" for i in range(1, 8)]
+# ACTION_LIMIT (robot/segments.py): the bounds a command must respect to run at all (m, rad); the
+# controller clamps tighter limits itself. Re-exported here, where the remote policy checks it.
+__all__ = ["ACTION_LIMIT", "JOINT_NAMES", "ArmDriver", "main"]
+JOINT_NAMES = list(ARM_JOINT_NAMES)
+MAX_BUFFERED_TRAJECTORIES = 4  # trajectories waiting for their ActionSegment (normally at most one)
+_TIME_TOL_S = 2e-3  # how far a point's time_from_start may be off the 0.1 s control grid
 
 PARAMS = (
     Param("task", "drawer_cycle", "task of the episodes (an EpisodeCommand may name another)",
@@ -60,6 +86,14 @@ PARAMS = (
     Param("camera_rate_hz", 0.0, "rate of the overhead camera image (Hz, 0 = off)", low=0.0, high=30.0),
     Param("camera_size", 128, "camera image width and height (px)", low=16, high=1024),
     Param("record_sim_state", True, "put the simulator state before each step into StepReport (replay)"),
+    Param("interface", "native", "command interface: native (ActionSegment to the simulator's controller) or "
+          "trajectory (JointTrajectory in, joint_states + wrench out, as a real robot behind trajectory_bridge)",
+          choices=("native", "trajectory")),
+    Param("trajectory_topic", TRAJECTORY_TOPIC, "interface trajectory: JointTrajectory command topic"),
+    Param("gripper_topic", GRIPPER_TOPIC, "interface trajectory: gripper command topic "
+          "(std_msgs/Float64MultiArray, data[0] = finger position in m, 0 closed .. 0.04 open)"),
+    Param("bridge_wait_s", 30.0, "interface trajectory: how long an episode start waits for a trajectory "
+          "publisher before it is rejected (s)", low=0.0, high=600.0),
     Param("autostart", True, "configure and activate on start (no lifecycle manager needed)"),
 )
 
@@ -85,6 +119,13 @@ class ArmDriver(ManagedNode):
         self.resample_count = 0
         self.reflection_count = 0
         self._last_token = ""
+        self.trajectory_mode = self.params["interface"] == "trajectory"
+        # interface trajectory: the validated segment waiting for its trajectory, and the reverse
+        self.pending_segment: tuple[ActionSegment, np.ndarray] | None = None
+        self.trajectories: list[tuple[np.ndarray, np.ndarray | None]] = []
+        self.holds_acknowledged = 0
+        self._gripper = 0.0
+        self._pending_start: tuple[EpisodeCommand, float] | None = None
 
     # lifecycle ------------------------------------------------------------------------------------
     def setup(self) -> None:
@@ -100,6 +141,9 @@ class ArmDriver(ManagedNode):
         self.pub_image = advertise(self, Image, Topics.IMAGE_OVERHEAD, SENSOR_QOS)
         subscribe(self, ActionSegment, Topics.ACTION, self._on_action, COMMAND_QOS)
         subscribe(self, EpisodeCommand, Topics.EPISODE_COMMAND, self._on_command, COMMAND_QOS)
+        if self.trajectory_mode:
+            subscribe(self, JointTrajectory, self.params["trajectory_topic"], self._on_trajectory, COMMAND_QOS)
+            subscribe(self, Float64MultiArray, self.params["gripper_topic"], self._on_gripper, COMMAND_QOS)
         self.create_timer(0.05, self._watchdog)
         if self.params["sensor_rate_hz"] > 0:
             self.create_timer(1.0 / self.params["sensor_rate_hz"], self._publish_sensors)
@@ -115,6 +159,8 @@ class ArmDriver(ManagedNode):
     # episodes -------------------------------------------------------------------------------------
     def _on_command(self, msg: EpisodeCommand) -> None:
         if msg.command == EpisodeCommand.COMMAND_STOP:
+            if self._pending_start is not None and self._pending_start[0].episode_id == msg.episode_id:
+                self._pending_start = None
             if self.active and msg.episode_id == self.episode_id:
                 self.active = False
                 self._publish_status(EpisodeStatus.EVENT_END, reason="aborted")
@@ -122,6 +168,14 @@ class ArmDriver(ManagedNode):
         if msg.command != EpisodeCommand.COMMAND_START:
             self._reject("episode_command", f"unknown command {msg.command}")
             return
+        if self.trajectory_mode and self.count_publishers(self.params["trajectory_topic"]) == 0:
+            # behind a bridge, an episode whose first segment nobody turns into a trajectory would only
+            # time out: start it once the bridge is up (checked by the watchdog timer)
+            self._pending_start = (msg, time.monotonic())
+            return
+        self._start_episode(msg)
+
+    def _start_episode(self, msg: EpisodeCommand) -> None:
         from physreflect_ros.sim.env import make_env
 
         task = msg.task or self.task
@@ -144,7 +198,12 @@ class ArmDriver(ManagedNode):
         self.resample_count = 0
         self.reflection_count = 0
         self._last_token = ""
+        self.pending_segment = None
+        self.trajectories = []
+        self._gripper = float(self.env.gripper_cmd)
         self.last_command = time.monotonic()
+        if self.trajectory_mode:
+            self._publish_sensors()  # first, so the bridge plans step 0 from this episode's posture
         self._publish_status(EpisodeStatus.EVENT_START)
         self._publish_observation(0)
 
@@ -155,18 +214,9 @@ class ArmDriver(ManagedNode):
     def _validate(self, msg: ActionSegment) -> tuple[np.ndarray | None, str]:
         # the message itself first (so a malformed command is named for what is wrong with it),
         # then whether it applies to the running episode and the step the driver waits for
-        if msg.action_dim != 7:
-            return None, f"action_dim must be 7, got {msg.action_dim}"
-        acts = np.asarray(msg.actions, dtype=np.float64)
-        if msg.horizon < 1 or acts.size != msg.horizon * 7:
-            return None, f"expected horizon*7 = {msg.horizon * 7} actions values, got {acts.size}"
-        if not 1 <= msg.execute_steps <= msg.horizon:
-            return None, f"execute_steps must be in 1..{msg.horizon}, got {msg.execute_steps}"
-        acts = acts.reshape(msg.horizon, 7)[: msg.execute_steps]
-        if not np.all(np.isfinite(acts)):
-            return None, "actions contain NaN or inf"
-        if np.any(np.abs(acts[:, :6]) > ACTION_LIMIT) or np.any((acts[:, 6] < -1e-6) | (acts[:, 6] > 1 + 1e-6)):
-            return None, f"actions out of range (|delta| <= {ACTION_LIMIT.tolist()}, gripper in [0, 1])"
+        acts, why = check_segment(np.asarray(msg.actions), msg.horizon, msg.action_dim, msg.execute_steps)
+        if acts is None:
+            return None, why
         if not self.active or self.env is None:
             return None, f"no episode is running (command for episode {msg.episode_id})"
         if msg.episode_id != self.episode_id:
@@ -190,21 +240,34 @@ class ArmDriver(ManagedNode):
         if self.holding:
             self.get_logger().info("commands resumed: leaving hold")
             self.holding = ""
+        if msg.hold:
+            acts = np.zeros((1, 7))
+            acts[0, 6] = self.env.gripper_cmd
+        if self.trajectory_mode:
+            self.pending_segment = (msg, acts)
+            self._try_pair()
+            return
+        rows = acts.astype(np.float32)
+        self._execute(msg, acts, len(rows), lambda i: self.env.step(rows[i].astype(np.float64)))
+
+    def _execute(self, msg: ActionSegment, acts: np.ndarray, n: int, step: Any) -> None:
+        """Run n control steps (step(i) -> StepResult), publish observations, the StepReport, the status."""
         env = self.env
         sim_state = env.get_sim_state() if self.params["record_sim_state"] else np.zeros(0)
         stage_before = env.completed
-        applied, events, clamp_reasons, out = [], [], [], None
-        if msg.hold:
-            acts = np.zeros((1, 7))
-            acts[0, 6] = env.gripper_cmd
-        rows = acts.astype(np.float32)
-        for i, a in enumerate(rows):
-            out = env.step(a.astype(np.float64))
+        applied: list[np.ndarray] = []
+        events: list[dict[str, Any]] = []
+        clamp_reasons: list[str] = []
+        out = None
+        for i in range(n):
+            out = step(i)
+            if self.trajectory_mode:
+                self._publish_sensors()  # the bridge plans the next segment from this joint state
             applied.append(np.asarray(out.info["action_applied"], dtype=np.float32))
             clamp_reasons.extend(r for r in out.clamp_reasons if r not in clamp_reasons)
             events.extend(out.info["events"])
             limit_hit = env.step_count >= self.max_steps
-            last = out.done or limit_hit or i == len(rows) - 1
+            last = out.done or limit_hit or i == n - 1
             self._publish_observation(self.expected_step + 1 if last else -1, done=bool(out.done or limit_hit))
             if out.done or limit_hit:
                 break
@@ -231,6 +294,9 @@ class ArmDriver(ManagedNode):
         rep.sim_state_before = as_array(sim_state, "float64")
         self.pub_report.publish(rep)
         self.expected_step += 1
+        # anything buffered now predates the observation just published, so it belongs to no later step
+        self.pending_segment = None
+        self.trajectories = []
         self.success = rep.success
         self.stage_events.extend(rep.events)
         if rep.stage_advanced:
@@ -241,6 +307,16 @@ class ArmDriver(ManagedNode):
             self._publish_status(EpisodeStatus.EVENT_END, reason=reason)
 
     def _watchdog(self) -> None:
+        if self._pending_start is not None:
+            cmd, since = self._pending_start
+            if self.count_publishers(self.params["trajectory_topic"]) > 0:
+                self._pending_start = None
+                self._start_episode(cmd)
+            elif time.monotonic() - since > self.params["bridge_wait_s"]:
+                self._pending_start = None
+                self._reject("episode_command", f"cannot start episode {cmd.episode_id}: nothing publishes "
+                             f"{self.params['trajectory_topic']} after {self.params['bridge_wait_s']} s "
+                             "(interface trajectory needs trajectory_bridge or another trajectory source)")
         if not self.active or self.holding:
             return
         idle = time.monotonic() - self.last_command
@@ -249,6 +325,85 @@ class ArmDriver(ManagedNode):
             self.holding = f"holding: no valid command for {idle:.2f} s (watchdog {limit} s)"
             self.get_logger().warning(self.holding)
             self._publish_status(EpisodeStatus.EVENT_STAGE)
+
+    # trajectory interface -------------------------------------------------------------------------
+    def _on_gripper(self, msg: Float64MultiArray) -> None:
+        data = list(msg.data)
+        if len(data) < 1 or not np.isfinite(data[0]):
+            self._reject("gripper_command", f"expected data[0] = a finite finger position (m), got {data}")
+            return
+        self._gripper = gripper_command(data[0])
+
+    def _parse_trajectory(self, msg: JointTrajectory) -> tuple[np.ndarray, np.ndarray | None, bool] | str:
+        """(positions (n, 7) rad in joint1..7 order, finger positions (n,) m or None, is a hold) or why not."""
+        names = list(msg.joint_names)
+        known = (*ARM_JOINT_NAMES, *FINGER_JOINT_NAMES)
+        if len(set(names)) != len(names) or any(n not in known for n in names):
+            return f"joint_names must be distinct names out of {list(known)}, got {names}"
+        if any(n not in names for n in ARM_JOINT_NAMES):
+            return f"joint_names must include every arm joint {list(ARM_JOINT_NAMES)}, got {names}"
+        if not msg.points:
+            return "a trajectory without points (to hold, send one point at the current posture)"
+        pos = np.full((len(msg.points), len(names)), np.nan)
+        times = np.empty(len(msg.points))
+        for k, pt in enumerate(msg.points):
+            if len(pt.positions) != len(names):
+                return f"point {k} has {len(pt.positions)} positions for {len(names)} joint names"
+            pos[k] = pt.positions
+            times[k] = pt.time_from_start.sec + 1e-9 * pt.time_from_start.nanosec
+        if not np.all(np.isfinite(pos)):
+            return "positions contain NaN or inf"
+        if times[0] <= 0 or np.any(np.diff(times) <= 0):
+            return f"time_from_start must be positive and strictly increasing, got {times.tolist()}"
+        vel = list(msg.points[0].velocities)
+        hold = len(msg.points) == 1 and len(vel) == len(names) and all(v == 0.0 for v in vel)
+        grid = CONTROL_PERIOD_S * np.arange(1, len(times) + 1)
+        if not hold and np.any(np.abs(times - grid) > _TIME_TOL_S):
+            return (f"points must come every {CONTROL_PERIOD_S} s (the simulated controller runs one per "
+                    f"control period), got time_from_start {times.tolist()}")
+        arm = pos[:, [names.index(n) for n in ARM_JOINT_NAMES]]
+        finger = next((pos[:, names.index(n)] for n in FINGER_JOINT_NAMES if n in names), None)
+        return arm, finger, hold
+
+    def _on_trajectory(self, msg: JointTrajectory) -> None:
+        parsed = self._parse_trajectory(msg)
+        if isinstance(parsed, str):
+            self._reject("joint_trajectory", parsed)
+            return
+        arm, finger, hold = parsed
+        if hold:
+            # a stop (one point, zero velocity: the bridge's watchdog or an abort). Between decision
+            # steps the world is paused with the servos at the current pose, so the arm already
+            # holds: acknowledged, never executed and never paired with a segment, whose own
+            # trajectories carry no velocities
+            self.holds_acknowledged += 1
+            return
+        if not self.active or self.env is None:
+            self._reject("joint_trajectory", "no episode is running")
+            return
+        if len(self.trajectories) >= MAX_BUFFERED_TRAJECTORIES:
+            self.trajectories.pop(0)
+            self._reject("joint_trajectory", "dropped the oldest buffered trajectory: no ActionSegment came for it")
+        self.trajectories.append((arm, finger))
+        self._try_pair()
+
+    def _try_pair(self) -> None:
+        if self.pending_segment is None or not self.trajectories:
+            return
+        msg, acts = self.pending_segment
+        arm, finger = self.trajectories.pop(0)
+        self.pending_segment = None
+        n = min(len(arm), len(acts))
+        if len(arm) > len(acts):
+            self._reject("joint_trajectory", f"{len(arm)} points for {len(acts)} commanded actions: "
+                         f"the last {len(arm) - len(acts)} not executed")
+
+        def step(i: int) -> Any:
+            if finger is not None:
+                self._gripper = gripper_command(finger[i])
+            return self.env.step_joint_targets(arm[i], self._gripper)
+
+        self._execute(msg, acts, n, step)
 
     # publishing -----------------------------------------------------------------------------------
     def _publish_observation(self, decision_step: int, done: bool = False) -> None:
@@ -295,11 +450,21 @@ class ArmDriver(ManagedNode):
         js.header.stamp = now
         js.name = JOINT_NAMES
         js.position, js.velocity = [float(x) for x in o.qpos], [float(x) for x in o.qvel]
+        wrench = o.wrench
+        if self.trajectory_mode:
+            # as a robot publishes them: the finger joints too, and the raw (untared) F/T reading in
+            # the sensor frame; taring and rotating into the base frame is the bridge's job
+            p = self.env.physics
+            js.name = JOINT_NAMES + list(FINGER_JOINT_NAMES)
+            js.position = [*js.position, *(float(x) for x in p.data.qpos[p.finger_qadr])]
+            dofs = [p.model.joint(n).dofadr[0] for n in FINGER_JOINTS]
+            js.velocity = [*js.velocity, *(float(x) for x in p.data.qvel[dofs])]
+            wrench = p.ft_wrench()
         self.pub_joints.publish(js)
         w = WrenchStamped()
         w.header.stamp, w.header.frame_id = now, "ft_sensor"
-        w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = (float(x) for x in o.wrench[:3])
-        w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = (float(x) for x in o.wrench[3:])
+        w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = (float(x) for x in wrench[:3])
+        w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = (float(x) for x in wrench[3:])
         self.pub_wrench.publish(w)
         pa = PoseArray()
         pa.header.stamp, pa.header.frame_id = now, "base"

@@ -40,20 +40,25 @@ def execution_config(params: dict[str, Any]) -> Any:
     )
 
 
-def build_controller(params: dict[str, Any]) -> Any:
-    """The Controller every decision node uses (same factory as the in-process runner)."""
+def build_controller(params: dict[str, Any], policy: Any = None) -> Any:
+    """The Controller every decision node uses (same factory as the in-process runner); `policy`
+    replaces the checkpoint's built-in policy (a PolicyBackend, e.g. a policy server)."""
     from physreflect_ros.graph.factory import load_controller
 
-    return load_controller(Path(params["models_dir"]), execution_config(params))
+    return load_controller(Path(params["models_dir"]), execution_config(params), policy=policy)
 
 
 class DecisionNode(ManagedNode):
     """Shared part of policy_sampler, feasibility_scorer and reflector: the Controller, the
     current episode (from EpisodeStatus START) and the reject counter."""
 
+    def make_policy(self) -> Any:
+        """The PolicyBackend of the controller; None = the checkpoint's built-in policy."""
+        return None
+
     def setup(self) -> None:
         """Load the checkpoint the variant needs (torch) and follow the episode status."""
-        self.controller = build_controller(self.params)
+        self.controller = build_controller(self.params, self.make_policy())
         self.spec = self.controller.spec
         self.episode_id: int | None = None
         self.rejects = RejectLog(self)

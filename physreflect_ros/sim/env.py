@@ -20,7 +20,15 @@ from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.sim import disturbances as dist
 from physreflect_ros.sim.errors import ActionError, ConfigError, StateError
 from physreflect_ros.sim.perception import HISTORY_LEN, STATE_SPEC, Obs, perceive
-from physreflect_ros.sim.physics import N_CHUNKS, N_SUBSTEPS, PHYSICS_DT, RAMP_CHUNKS, Physics, build_scene_xml
+from physreflect_ros.sim.physics import (
+    N_CHUNKS,
+    N_SUBSTEPS,
+    PHYSICS_DT,
+    RAMP_CHUNKS,
+    ControlReport,
+    Physics,
+    build_scene_xml,
+)
 from physreflect_ros.sim.tasks import TASKS
 from physreflect_ros.sim.tasks.base import ExpertNoise, Task
 
@@ -167,11 +175,34 @@ class Env:
     def step(self, action: np.ndarray) -> StepResult:
         """Apply one action for one control period (0.1 s) and report the outcome."""
         a = self._validate(action)
+        q_cmd, finger, report = self.physics.compute_command(a)
+        return self._advance(q_cmd, finger, report)
+
+    def step_joint_targets(self, q_target: np.ndarray, gripper: float) -> StepResult:
+        """Servo toward joint targets (rad, (7,)) and a gripper command in [0, 1] for one control period."""
+        # one trajectory point of a joint-trajectory controller: the same limits, disturbances and task
+        # bookkeeping as step(), so only the command interface differs
+        try:
+            q = np.asarray(q_target, dtype=np.float64)
+            g = float(gripper)
+        except (TypeError, ValueError) as exc:
+            msg = f"joint targets must be 7 numbers (rad) and gripper one number, got {q_target!r}, {gripper!r}"
+            raise ActionError(msg) from exc
+        if q.shape != (7,):
+            msg = f"joint targets must have shape (7,) (rad, joint1..joint7), got {q.shape}"
+            raise ActionError(msg)
+        if not (np.all(np.isfinite(q)) and np.isfinite(g)):
+            msg = f"joint targets or gripper contain NaN or infinite values: {q.tolist()}, {g}"
+            raise ActionError(msg)
+        q_cmd, finger, report = self.physics.joint_command(q, g)
+        return self._advance(q_cmd, finger, report)
+
+    def _advance(self, q_cmd: np.ndarray, finger: float, report: ControlReport) -> StepResult:
+        """One control period toward servo targets: disturbances, the ramped servo command, stages, outcome."""
         p = self.physics
         m, d = p.model, p.data
         cfg = self.disturbances
         rng = dist.step_rng(self.episode_seed, self.step_count)
-        q_cmd, finger, report = p.compute_command(a)
         step_events: list[dict[str, Any]] = []
         if cfg.actuator_noise > 0 or cfg.actuator_bias > 0:
             q_cmd = q_cmd + self.bias + rng.normal(0.0, cfg.actuator_noise, 7)

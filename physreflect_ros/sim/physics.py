@@ -118,6 +118,13 @@ def rpy_to_mat(rpy: np.ndarray) -> np.ndarray:
     )
 
 
+def mat_to_rpy(rot: np.ndarray) -> np.ndarray:
+    """Base-frame roll, pitch, yaw (rad) of a rotation matrix: the inverse of rpy_to_mat (|pitch| <= pi/2)."""
+    r = np.asarray(rot, dtype=np.float64).reshape(3, 3)
+    pitch = -np.arcsin(np.clip(r[2, 0], -1.0, 1.0))
+    return np.array([np.arctan2(r[2, 1], r[2, 2]), pitch, np.arctan2(r[1, 0], r[0, 0])])
+
+
 def rotvec_from_mat(rot: np.ndarray) -> np.ndarray:
     """Axis-angle vector (rad) of a rotation matrix."""
     quat = np.empty(4)
@@ -184,6 +191,9 @@ class Physics:
         self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
         self.state_size = mujoco.mj_stateSize(m, self._state_spec)
         self.q_home = self._solve_home()
+        # a private MjData for forward kinematics of commanded postures, so computing what a joint
+        # target amounts to never touches the simulated state
+        self._kin = mujoco.MjData(m)
 
     # ---- kinematics -------------------------------------------------------------------------
     def tcp_pos(self) -> np.ndarray:
@@ -286,6 +296,43 @@ class Physics:
         applied[:3] = p_clamped - p
         finger = FINGER_OPEN * (1.0 - a[6])
         return q_lim, finger, ControlReport(bool(reasons), tuple(reasons), applied)
+
+    def tcp_pose_at(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tool-centre-point position (m) and 3x3 orientation at arm posture q (rad), kinematics only."""
+        self._kin.qpos[self.arm_qadr] = q
+        mujoco.mj_kinematics(self.model, self._kin)
+        return self._kin.site_xpos[self.tcp_id].copy(), self._kin.site_xmat[self.tcp_id].reshape(3, 3).copy()
+
+    def joint_command(self, q_target: np.ndarray, gripper: float) -> tuple[np.ndarray, float, ControlReport]:
+        """Joint and finger targets for one trajectory point (finite, q_target shape (7,)); clamps and reports.
+
+        The limits of compute_command: the joint step from the measured posture to the velocity
+        limits over one control period, the targets into the joint ranges, the gripper into [0, 1].
+        action_applied is the end-effector delta the clamped target amounts to, relative to the
+        measured tcp pose, i.e. what compute_command reports for an action, so a step reads the same
+        whichever interface commanded it.
+        """
+        reasons: list[str] = []
+        g = float(np.clip(gripper, 0.0, 1.0))
+        if g != gripper:
+            reasons.append("gripper_range")
+        q = self.arm_q()
+        dq = np.asarray(q_target, dtype=np.float64) - q
+        vmax = JOINT_VEL_LIMIT / CONTROL_HZ
+        ratio = float(np.max(np.abs(dq) / vmax))
+        if ratio > 1.0:
+            dq /= ratio
+            reasons.append("joint_velocity")
+        q_cmd = q + dq
+        q_lim = np.clip(q_cmd, self.joint_lo + 0.01, self.joint_hi - 0.01)
+        if np.any(q_lim != q_cmd):
+            reasons.append("joint_limit")
+        pos, rot = self.tcp_pose_at(q_lim)
+        applied = np.empty(7)
+        applied[:3] = pos - self.tcp_pos()
+        applied[3:6] = mat_to_rpy(rot @ self.tcp_mat().T)
+        applied[6] = g
+        return q_lim, FINGER_OPEN * (1.0 - g), ControlReport(bool(reasons), tuple(reasons), applied)
 
     def forward(self) -> None:
         """Recompute all derived quantities (kinematics, contacts, sensors) for the current state."""
