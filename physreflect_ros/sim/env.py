@@ -391,9 +391,23 @@ class Env:
         except KeyError:
             msg = f"unknown camera {camera!r}"
             raise ConfigError(msg) from None
-        with mujoco.Renderer(p.model, height, width) as r:
-            r.update_scene(p.data, camera=camera)
-            return r.render().copy()
+        # one renderer per (model, size), kept: creating a GL context costs 100-400 ms here against
+        # ~30 ms for the frame itself, so a 10 Hz camera could not keep up with a fresh one per frame
+        key = (id(p.model), width, height)
+        cached = self.__dict__.get("_renderer")
+        if cached is None or cached[0] != key:
+            if cached is not None:
+                cached[1].close()
+            self._renderer = (key, mujoco.Renderer(p.model, height, width))
+        r = self._renderer[1]
+        r.update_scene(p.data, camera=camera)
+        return r.render().copy()
+
+    def close(self) -> None:
+        """Free the cached renderer (GL context), if any."""
+        cached = self.__dict__.pop("_renderer", None)
+        if cached is not None:
+            cached[1].close()
 
 
 class Expert:

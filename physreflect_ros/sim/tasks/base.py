@@ -257,6 +257,10 @@ class DartNoise:
         return a
 
 
+FUNNEL_START = 0.006  # m of lateral error below which the expert descends at full speed
+FUNNEL_WIDTH = 0.02  # m: at FUNNEL_START + FUNNEL_WIDTH lateral error it does not descend at all
+
+
 def move_action(
     env: Env, target: Vec, grip: float, *, yaw: float = 0.0, speed: float = 0.035, noise: ExpertNoise | None = None
 ) -> Action:
@@ -265,6 +269,12 @@ def move_action(
     rot = env.physics.tcp_mat()
     tgt = np.asarray(target, dtype=np.float64) + (noise.bias if noise is not None else 0.0)
     d = tgt - p
+    lateral = float(np.linalg.norm(d[:2]))
+    if d[2] < 0.0 and lateral > FUNNEL_START:
+        # descend only as fast as the tcp lines up laterally (a funnel): from any state a little off
+        # the path the expert's action corrects first, so a cloned policy that starts a descent too
+        # early still lands on its target instead of pushing the object aside
+        d[2] *= max(0.0, 1.0 - (lateral - FUNNEL_START) / FUNNEL_WIDTH)
     n = float(np.linalg.norm(d))
     if n > speed:
         d *= speed / n
