@@ -11,6 +11,9 @@ the graph records. One bag folder per task: OUT/<task>/ (rosbag2 MCAP + metadata
   --kind dart the clean expert's actions recorded as commanded, executed with injected correlated
               noise (DART): the built-in policy learns from these labels how the expert corrects
               the deviations a cloned policy makes (`train phase1 --dart DIR`)
+  --kind dagger --policy MODEL_DIR: the policy acts on a fraction 1 - beta of the steps, the clean
+              expert on the rest, and the expert's action is recorded as commanded at every step:
+              expert labels on the states the policy visits (DAgger); train with --dart DIR as well
 
 Seeds: episode e of task T uses sim seed SeedSequence([seed, crc32(T), e, kind code]) (kind code 0
 for hq, 1 for mix), so hq and mix never share a scene and every episode is reproducible alone.
@@ -36,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 TASK_IDS = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")
-KIND_CODE = {"hq": 0, "mix": 1, "eval": 2, "dart": 3}
+KIND_CODE = {"hq": 0, "mix": 1, "eval": 2, "dart": 3, "dagger": 4}
 MIX_ROTATION = ("expert", "noisy_expert", "noisy_expert")
 MIX_ROTATION_POLICY = ("expert", "noisy_expert", "policy")
 EPISODE_ID_STRIDE = 100_000
@@ -54,8 +57,8 @@ def episode_source(kind: str, episode: int, with_policy: bool) -> str:
     """Which actor runs episode e of a dataset kind."""
     if kind == "hq":
         return "expert"
-    if kind == "dart":
-        return "dart"
+    if kind in ("dart", "dagger"):
+        return kind
     rot = MIX_ROTATION_POLICY if with_policy else MIX_ROTATION
     return rot[episode % len(rot)]
 
@@ -70,9 +73,14 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--task", default="all", help=f"one of {', '.join(TASK_IDS)} or 'all' (default)")
     p.add_argument(
-        "--kind", choices=("hq", "mix", "dart"), default="hq",
-        help="hq: expert only; mix: expert + noisy (+ policy); dart: expert labels executed with noise",
+        "--kind", choices=("hq", "mix", "dart", "dagger"), default="hq",
+        help="hq: expert only; mix: expert + noisy (+ policy); dart: expert labels executed with noise; "
+        "dagger: expert labels on states the policy visits (needs --policy)",
     )
+    p.add_argument("--beta", type=float, default=0.5,
+                   help="dagger: fraction of steps the expert executes (default 0.5)")
+    p.add_argument("--temperature", type=float, default=0.3,
+                   help="dagger/mix: sampling temperature of the policy (default 0.3)")
     p.add_argument("--dart-scale", type=float, default=1.0,
                    help="DART noise scale (1.0 = 8 mm / 0.03 rad stationary std per axis; default 1.0)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per task (default 20)")
@@ -98,6 +106,8 @@ def collect(
     record_sim_state: bool = True,
     progress: bool = True,
     dart_scale: float = 1.0,
+    beta: float = 0.5,
+    temperature: float = 0.3,
 ) -> dict[str, dict[str, Any]]:
     """Collect `episodes` per task into out/<task>/; returns per-task counts and success rates."""
     from tqdm import tqdm
@@ -106,11 +116,11 @@ def collect(
     from physreflect_ros.graph.episode import run_episode
 
     controller = None
-    if policy_dir is not None and kind == "mix":
+    if policy_dir is not None and kind in ("mix", "dagger"):
         from physreflect_ros.core.controller import ExecutionConfig
         from physreflect_ros.graph.factory import load_controller
 
-        controller = load_controller(policy_dir, ExecutionConfig(variant="base"))
+        controller = load_controller(policy_dir, ExecutionConfig(variant="base", temperature=temperature))
     out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, dict[str, Any]] = {}
     bar = tqdm(total=len(tasks) * episodes, desc=f"collect {kind}", disable=not progress, dynamic_ncols=True)
@@ -125,19 +135,21 @@ def collect(
         t0 = time.perf_counter()
         with BagWriter(bag_dir) as writer:
             writer.set_custom("physreflect.collect", json.dumps({"task": task, "kind": kind, "seed": seed,
-                                                                  "episodes": episodes, "dart_scale": dart_scale}))
+                                                                  "episodes": episodes, "dart_scale": dart_scale,
+                                                                  "beta": beta, "temperature": temperature}))
             for e in range(episodes):
                 src = episode_source(kind, e, controller is not None)
                 res = run_episode(
                     task,
                     episode_seed(seed, task, e, kind),
                     source=src,
-                    controller=controller if src == "policy" else None,
+                    controller=controller if src in ("policy", "dagger") else None,
                     disturbances=disturbances,
                     episode_id=ti * EPISODE_ID_STRIDE + e,
                     sink=writer.write_plain,
                     record_sim_state=record_sim_state,
                     dart_scale=dart_scale,
+                    dagger_beta=beta,
                 )
                 per_src.setdefault(src, []).append(int(res.success))
                 steps += res.steps
@@ -171,14 +183,22 @@ def _collect(args: argparse.Namespace) -> int:
     if not 0.0 <= args.dart_scale <= 10.0:
         print(f"error: --dart-scale must be in [0, 10], got {args.dart_scale}", file=sys.stderr)
         return 2
-    if args.policy is not None and args.kind != "mix":
-        print("error: --policy only applies to --kind mix", file=sys.stderr)
+    if args.policy is not None and args.kind not in ("mix", "dagger"):
+        print("error: --policy only applies to --kind mix or dagger", file=sys.stderr)
+        return 2
+    if args.kind == "dagger" and args.policy is None:
+        print("error: --kind dagger needs --policy MODEL_DIR (the policy whose states get expert labels)",
+              file=sys.stderr)
+        return 2
+    if not 0.0 <= args.beta <= 1.0 or not 0.0 < args.temperature <= 10.0:
+        print(f"error: --beta must be in [0, 1] and --temperature in (0, 10], got {args.beta}, {args.temperature}",
+              file=sys.stderr)
         return 2
     try:
         summary = collect(
             tasks, args.kind, args.episodes, args.out, seed=args.seed, policy_dir=args.policy,
             disturbances=args.disturbances, record_sim_state=not args.no_sim_state, progress=not args.no_progress,
-            dart_scale=args.dart_scale,
+            dart_scale=args.dart_scale, beta=args.beta, temperature=args.temperature,
         )
     except (FileExistsError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

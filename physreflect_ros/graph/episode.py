@@ -28,7 +28,11 @@ Sink = Callable[[str, str, dict[str, Any], int], None]
 # expert: the clean scripted expert; noisy_expert: its actions perturbed (and recorded perturbed);
 # dart: the clean expert's action is recorded as commanded but executed with injected correlated
 # noise (sim.tasks.base.DartNoise), so the labels show how the expert corrects deviations
-SOURCES = ("policy", "expert", "noisy_expert", "dart")
+# dagger: the policy (controller) acts on a fraction 1 - dagger_beta of the steps, the clean expert on
+# the rest, and the expert's action is recorded as commanded at every step: the expert's labels on the
+# states the policy itself visits (DAgger, Ross et al., 2011). The scripted expert is closed-loop within
+# each phase of its script, so its label is its correction from wherever the policy took the arm.
+SOURCES = ("policy", "expert", "noisy_expert", "dart", "dagger")
 
 
 @dataclass
@@ -85,6 +89,7 @@ def run_episode(
     expert_rng: np.random.Generator | None = None,
     mjcf_path: str | None = None,
     dart_scale: float = 1.0,
+    dagger_beta: float = 0.5,
 ) -> EpisodeResult:
     """Run one episode in-process and return its result; each step's Transition goes to `sink`."""
     from physreflect_ros.sim.env import make_env
@@ -92,8 +97,8 @@ def run_episode(
     if source not in SOURCES:
         msg = f"source must be one of {SOURCES}, got {source!r}"
         raise ValueError(msg)
-    if source == "policy" and controller is None:
-        msg = "source 'policy' needs a Controller"
+    if source in ("policy", "dagger") and controller is None:
+        msg = f"source {source!r} needs a Controller"
         raise ValueError(msg)
     t0 = time.perf_counter()
     env = make_env(task, seed, disturbances, mjcf_path)
@@ -107,6 +112,7 @@ def run_episode(
             from physreflect_ros.sim.tasks.base import DartNoise
 
             dart = DartNoise(rng, dart_scale)
+        mix_rng = np.random.default_rng([seed, 0xDA66E7])  # which steps the expert takes
     variant = controller.config.variant if controller is not None else "expert"
     if controller is not None:
         controller.start_episode(seed, env.instruction)
@@ -139,6 +145,10 @@ def run_episode(
         executed = commanded
         if dart is not None:
             executed = np.asarray(dart.perturb(commanded[0]), dtype=np.float32)[None]
+        if source == "dagger" and mix_rng.random() >= dagger_beta:
+            decision = controller.decide(s_t, step)  # type: ignore[union-attr]
+            executed = np.asarray(decision.selection.segment[:1], dtype=np.float32)
+            decision = None  # the record describes the expert's label, not a policy decision
         res.decision_ms.append((time.perf_counter() - td) * 1e3)
         applied, clamped = [], False
         stage_before = env.completed

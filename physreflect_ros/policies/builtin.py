@@ -58,12 +58,22 @@ class PolicyConfig:
     # that echo the previous action (tcp velocity, last gripper command): a behaviour-cloned policy
     # that sees them learns to copy its last action ("copycat") instead of reacting to the scene.
     ignored_inputs: tuple[int, ...] = ()
+    # state indices (relative positions, m) that also enter as tanh(x / fine_scale): after the global
+    # normalization a 1 cm alignment error is ~0.1 std, too small for the MLP to act on, so the cloned
+    # policy ignored it and missed its grasps; the squashed copy resolves millimetres near zero
+    fine_inputs: tuple[int, ...] = ()
+    fine_scale: float = 0.02  # m
 
     def __post_init__(self) -> None:
         self.hidden = tuple(int(h) for h in self.hidden)
         self.ignored_inputs = tuple(int(i) for i in self.ignored_inputs)
-        if any(not 0 <= i < self.state_dim for i in self.ignored_inputs):
-            msg = f"PolicyConfig.ignored_inputs must be in [0, {self.state_dim}), got {self.ignored_inputs}"
+        self.fine_inputs = tuple(int(i) for i in self.fine_inputs)
+        for name in ("ignored_inputs", "fine_inputs"):
+            if any(not 0 <= i < self.state_dim for i in getattr(self, name)):
+                msg = f"PolicyConfig.{name} must be in [0, {self.state_dim}), got {getattr(self, name)}"
+                raise PolicyConfigError(msg)
+        if not self.fine_scale > 0:
+            msg = f"PolicyConfig.fine_scale must be > 0, got {self.fine_scale}"
             raise PolicyConfigError(msg)
         self.action_low = tuple(float(x) for x in self.action_low)
         self.action_high = tuple(float(x) for x in self.action_high)
@@ -91,7 +101,7 @@ class PolicyConfig:
     def to_dict(self) -> dict[str, object]:
         """Plain-data form (lists instead of tuples)."""
         d = asdict(self)
-        for k in ("hidden", "action_low", "action_high", "ignored_inputs"):
+        for k in ("hidden", "action_low", "action_high", "ignored_inputs", "fine_inputs"):
             d[k] = list(d[k])
         return d
 
@@ -131,7 +141,9 @@ class BuiltinPolicy(nn.Module):
             self.set_normalization(stats)
         self.encoder = HashedTextEncoder(c.text_dim, c.n_buckets)
         self._seg = c.horizon * c.action_dim
-        self.trunk = MLP(c.state_dim + self.encoder.out_dim, c.hidden[:-1] or c.hidden, c.hidden[-1])
+        self._fine = list(c.fine_inputs)
+        n_in = c.state_dim + len(self._fine) + self.encoder.out_dim
+        self.trunk = MLP(n_in, c.hidden[:-1] or c.hidden, c.hidden[-1])
         self.head = nn.Linear(c.hidden[-1], c.n_components * (1 + 2 * self._seg))
         with torch.no_grad():
             # small initial means/stds keep the first NLL steps stable; the logit rows keep their
@@ -186,7 +198,10 @@ class BuiltinPolicy(nn.Module):
                 f"{tuple(states.shape)} and {len(instructions)}"
             )
             raise PolicyInputError(msg)
-        x = torch.cat(((states - self.s_mean) / self.s_std * self.in_mask, self.encoder(instructions)), dim=-1)
+        parts = [(states - self.s_mean) / self.s_std * self.in_mask]
+        if self._fine:
+            parts.append(torch.tanh(states[:, self._fine] / self.config.fine_scale))
+        x = torch.cat((*parts, self.encoder(instructions)), dim=-1)
         out = self.head(tF.silu(self.trunk(x)))
         m = self.config.n_components
         logits = out[:, :m]
