@@ -10,9 +10,12 @@ run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +36,9 @@ def register(subparsers: Any) -> None:
     g.add_argument("--max-steps", type=int, default=0, help="step limit per episode (0 = task default)")
     g.add_argument("--monitor", action="store_true",
                    help="run the episodes again with `physreflect monitor` attached and print both rates side by side")
+    g.add_argument("--executor", choices=("static", "rclpy", "both"), default="",
+                   help="executor of the node processes (default: $PHYSREFLECT_EXECUTOR, else static); "
+                        "both = rclpy, then static, in one run")
     g.add_argument("--json", action="store_true", help="print JSON")
     g.set_defaults(func=run_graph_bench)
 
@@ -52,41 +58,78 @@ def run_graph_bench(args: argparse.Namespace) -> int:
         steps_in += r.steps
     wall_in = time.perf_counter() - t0
 
-    graph = _graph_run(args, seeds)
+    from physreflect_ros.nodes.common import EXECUTOR_ENV
+
+    default_kind = os.environ.get(EXECUTOR_ENV, "") or "static"
+    kinds = ["rclpy", "static"] if args.executor == "both" else [args.executor or default_kind]
+    runs: dict[str, dict[str, Any]] = {}
+    for kind in kinds:
+        with _environ(EXECUTOR_ENV, kind):
+            runs[kind] = _graph_run(args, seeds, monitor=getattr(args, "monitor", False) and kind == kinds[-1])
     rate_in = steps_in / wall_in
-    rate_graph = graph["steps"] / graph["wall_s"] if graph["wall_s"] > 0 else 0.0
+    by_kind = {kind: _graph_figures(g, rate_in) for kind, g in runs.items()}
+    graph, figures = runs[kinds[-1]], by_kind[kinds[-1]]
     result = {
         "task": args.task, "variant": args.variant, "episodes": args.episodes,
         "in_process": {"steps": steps_in, "wall_s": round(wall_in, 3), "steps_per_s": round(rate_in, 1)},
-        "graph": {"steps": graph["steps"], "wall_s": round(graph["wall_s"], 3), "steps_per_s": round(rate_graph, 1),
-                  "lost_messages": graph["lost"]},
-        "graph_slowdown": round(rate_in / rate_graph, 2) if rate_graph else None,
+        "executor": kinds[-1],
+        "graph": figures["graph"],
+        "graph_slowdown": figures["graph_slowdown"],
         "peak_rss_mb": graph["rss"],
         "cpu_s_per_node": graph["cpu"],
     }
+    if len(kinds) > 1:
+        result["by_executor"] = by_kind
     if graph.get("monitor") is not None:
         result["monitor"] = graph["monitor"]
     if args.json:
         print(json.dumps(result, indent=2))
-    else:
-        print(f"in-process: {steps_in} decision steps in {wall_in:.2f} s = {rate_in:.1f} steps/s")
-        print(f"ROS graph : {graph['steps']} decision steps in {graph['wall_s']:.2f} s = {rate_graph:.1f} steps/s "
-              f"(recording on; lost messages: {graph['lost'] or 'none'})")
-        print(f"graph is {result['graph_slowdown']}x slower than in-process (target <= 3x, >= 20 steps/s)")
-        print("peak RSS per node (MiB): " + ", ".join(f"{k} {v:.0f}" for k, v in graph["rss"].items() if v))
-        print("CPU s per node during the episodes: " + ", ".join(f"{k} {v}" for k, v in graph["cpu"].items()))
-        mon = graph.get("monitor")
-        if mon is not None:
-            print(f"decision rate  without monitor: {mon['without']['steps_per_s']:.1f} steps/s | "
-                  f"with monitor attached: {mon['with']['steps_per_s']:.1f} steps/s | "
-                  f"without again: {mon['without_after']['steps_per_s']:.1f} steps/s")
-            print(f"  with/without = {mon['ratio']}; the monitor saw {mon['monitor_transitions']} of "
-                  f"{mon['with']['steps']} transitions, lost {mon['monitor_lost']}, used {mon['monitor_cpu_s']} CPU s "
-                  f"during its pass")
+        return 0
+    print(f"in-process: {steps_in} decision steps in {wall_in:.2f} s = {rate_in:.1f} steps/s")
+    for kind, fig in by_kind.items():
+        g, run = fig["graph"], runs[kind]
+        print(f"ROS graph ({kind} executor): {g['steps']} decision steps in {g['wall_s']:.2f} s = "
+              f"{g['steps_per_s']:.1f} steps/s (recording on; lost messages: {g['lost_messages'] or 'none'})")
+        print(f"  graph is {fig['graph_slowdown']}x slower than in-process (target <= 3x, >= 20 steps/s)")
+        print("  peak RSS per node (MiB): " + ", ".join(f"{k} {v:.0f}" for k, v in run["rss"].items() if v))
+        print("  CPU s per node during the episodes: " + ", ".join(f"{k} {v}" for k, v in run["cpu"].items()))
+    mon = graph.get("monitor")
+    if mon is not None:
+        print(f"decision rate  without monitor: {mon['without']['steps_per_s']:.1f} steps/s | "
+              f"with monitor attached: {mon['with']['steps_per_s']:.1f} steps/s | "
+              f"without again: {mon['without_after']['steps_per_s']:.1f} steps/s")
+        print(f"  with/without = {mon['ratio']}; the monitor saw {mon['monitor_transitions']} of "
+              f"{mon['with']['steps']} transitions, lost {mon['monitor_lost']}, used {mon['monitor_cpu_s']} CPU s "
+              f"during its pass")
     return 0
 
 
-def _graph_run(args: argparse.Namespace, seeds: list[int]) -> dict[str, Any]:
+def _graph_figures(graph: dict[str, Any], rate_in: float) -> dict[str, Any]:
+    rate = graph["steps"] / graph["wall_s"] if graph["wall_s"] > 0 else 0.0
+    return {
+        "graph": {"steps": graph["steps"], "wall_s": round(graph["wall_s"], 3), "steps_per_s": round(rate, 1),
+                  "lost_messages": graph["lost"]},
+        "graph_slowdown": round(rate_in / rate, 2) if rate else None,
+        "peak_rss_mb": graph["rss"],
+        "cpu_s_per_node": graph["cpu"],
+    }
+
+
+@contextlib.contextmanager
+def _environ(name: str, value: str) -> Iterator[None]:
+    """os.environ[name] = value for the node processes started inside (the launcher copies os.environ)."""
+    old = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = old
+
+
+def _graph_run(args: argparse.Namespace, seeds: list[int], *, monitor: bool = False) -> dict[str, Any]:
     import rclpy
 
     from physreflect_ros.bag.reader import read_metadata
@@ -101,23 +144,26 @@ def _graph_run(args: argparse.Namespace, seeds: list[int]) -> dict[str, Any]:
     launcher.start()
     rss: dict[str, float | None] = {}
     cpu: dict[str, float] = {}
-    monitor: dict[str, Any] | None = None
+    monitor_result: dict[str, Any] | None = None
     steps, wall = 0, 0.0
     try:
         rclpy.init(domain_id=launcher.domain_id)
         client = EpisodeClient("bench_client")
         client.wait_for_graph(launcher.poll)
         cpu0 = launcher.cpu_seconds()
+        own0 = time.process_time()
         t0 = time.perf_counter()
         for e, seed in enumerate(seeds):
             o = client.run_episode(e + 1, seed, task=args.task, max_steps=args.max_steps, alive=launcher.poll)
             steps += o.steps
         wall = time.perf_counter() - t0
+        own = time.process_time() - own0
         cpu1 = launcher.cpu_seconds()
         cpu = {k: round((cpu1[k] or 0.0) - (cpu0[k] or 0.0), 2) for k in cpu1}
+        cpu["bench_client"] = round(own, 2)  # this process: the EpisodeClient spinning, the launcher's log readers
         rss = launcher.peak_rss_mb()
-        if getattr(args, "monitor", False):
-            monitor = _with_monitor(args, seeds, client, launcher, steps_without=steps, wall_without=wall)
+        if monitor:
+            monitor_result = _with_monitor(args, seeds, client, launcher, steps_without=steps, wall_without=wall)
         client.destroy_node()
     finally:
         rclpy.try_shutdown()
@@ -125,7 +171,7 @@ def _graph_run(args: argparse.Namespace, seeds: list[int]) -> dict[str, Any]:
     meta = read_metadata(bag) or {}
     counts = json.loads((meta.get("custom_data") or {}).get("physreflect.topic_counts", "{}"))
     lost = {t: c["lost"] for t, c in counts.items() if c.get("lost")}
-    return {"steps": steps, "wall_s": wall, "rss": rss, "lost": lost, "cpu": cpu, "monitor": monitor}
+    return {"steps": steps, "wall_s": wall, "rss": rss, "lost": lost, "cpu": cpu, "monitor": monitor_result}
 
 
 def _proc_cpu_s(pid: int) -> float | None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -10,7 +11,7 @@ from typing import Any
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -106,26 +107,56 @@ def declare_parameters(node: Node, params: Sequence[Param]) -> dict[str, Any]:
     return values
 
 
+# which executor run_node spins: "static" (nodes.executor.StaticWaitSetExecutor, the default) or
+# "rclpy" (rclpy's SingleThreadedExecutor, to compare or to rule the executor out)
+EXECUTOR_ENV = "PHYSREFLECT_EXECUTOR"
+EXECUTORS = ("static", "rclpy")
+
+
+def make_executor(node: Node | None = None) -> Executor:
+    """The executor named by $PHYSREFLECT_EXECUTOR; a node's `spin_batch_s` attribute (s) lets the
+    static executor gather messages before each wait (for nodes off the decision loop's path)."""
+    kind = os.environ.get(EXECUTOR_ENV, "") or "static"
+    if kind not in EXECUTORS:
+        msg = f"${EXECUTOR_ENV} must be one of {list(EXECUTORS)}, got {kind!r}"
+        raise ParameterError(msg)
+    if kind == "rclpy":
+        return SingleThreadedExecutor()
+    from physreflect_ros.nodes.executor import StaticWaitSetExecutor
+
+    return StaticWaitSetExecutor(batch_s=float(getattr(node, "spin_batch_s", 0.0) or 0.0))
+
+
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     """Jazzy shutdown idiom around one node; a bad parameter exits 2 with the message, not a traceback."""
     rclpy.init(args=args)
     node: Node | None = None
+    executor: Executor | None = None
     code = 0
     try:
         node = factory()
-        rclpy.spin(node)
+        executor = make_executor(node)
+        executor.add_node(node)
+        executor.spin()
     except ParameterError as exc:
         print(f"[error] {exc}", file=sys.stderr, flush=True)
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if executor is not None and node is not None:
+            # before destroy_node: the static executor holds the node's handles while it has a wait set
+            executor.remove_node(node)
         if node is not None:
             close = getattr(node, "close", None)
             if callable(close):
                 close()
             node.destroy_node()
         rclpy.try_shutdown()
+        if executor is not None:
+            # last: it destroys the SIGINT guard condition, which rclpy's signal thread may still be
+            # triggering right after a signal (destroying it earlier segfaulted 1 exit in 4)
+            executor.shutdown()
     return code
 
 

@@ -60,6 +60,12 @@ PARAMS = (
 class Recorder(ManagedNode):
     """Lifecycle node writing the graph's topics to one bag."""
 
+    # run_node's executor gathers messages for 5 ms before each wait: the recorder is off the
+    # decision loop's path, and taking a step's 8-10 messages in one or two wakeups instead of one
+    # each cut its CPU by about 40 % (0.65 -> 0.4 CPU s per 440 steps). 5 ms holds at most a few
+    # messages per topic, far below every subscription's depth, so nothing is displaced.
+    spin_batch_s = 0.005
+
     def __init__(self, node_name: str = "recorder") -> None:
         self.writer: BagWriter | None = None
         self._subs: list[Any] = []
