@@ -28,6 +28,11 @@ phase1:
   # hidden from the policy: they echo the previous action, and a cloned policy that sees them copies
   # its last action (tcp velocity ~ last delta; last gripper command) instead of reacting to the scene
   policy_ignored_fields: [ee_vel.x, ee_vel.y, ee_vel.z, gripper.command]
+  # also seen as tanh(x / 2 cm): after normalization a 1 cm alignment error was ~0.1 std and the cloned
+  # policy's lateral correction did not respond to it at all (probe: 0.0001 m of action per 3 cm of error)
+  policy_fine_fields: [obj0.rel_ee.x, obj0.rel_ee.y, obj0.rel_ee.z, obj0.rel_goal.x, obj0.rel_goal.y, obj0.rel_goal.z,
+                       obj1.rel_ee.x, obj1.rel_ee.y, obj1.rel_ee.z, obj1.rel_goal.x, obj1.rel_goal.y, obj1.rel_goal.z]
+  policy_fine_scale: 0.02
   tau_e_quantile: 0.95        # tau_E = 95% quantile of held-out executed expert segment energies
   tau_delta_quantile: 0.95    # tau_delta = 95% quantile of held-out one-step discrepancy norms
   tau_delta_scale: delta_std  # discrepancies divided per dim by the state-delta std (normalized units)

@@ -285,6 +285,10 @@ class Phase1Config:
     # StateSpec field names hidden from the policy (PolicyConfig.ignored_inputs), e.g. the tcp velocity
     # and the last gripper command, which echo the previous action
     policy_ignored_fields: tuple[str, ...] = ()
+    # StateSpec fields (relative positions, m) the policy also sees as tanh(x / policy_fine_scale)
+    # (PolicyConfig.fine_inputs): millimetre alignment errors the global normalization makes invisible
+    policy_fine_fields: tuple[str, ...] = ()
+    policy_fine_scale: float = 0.02
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
     # per-dim divisor of the discrepancy before tau_delta's norms: "delta_std" (the training data's
@@ -296,7 +300,8 @@ class Phase1Config:
     action_high: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 
     def __post_init__(self) -> None:
-        for name in ("hidden", "policy_hidden", "action_low", "action_high", "policy_ignored_fields"):
+        for name in ("hidden", "policy_hidden", "action_low", "action_high", "policy_ignored_fields",
+                     "policy_fine_fields"):
             setattr(self, name, tuple(getattr(self, name)))
         if self.energy_weights is not None:
             self.energy_weights = tuple(float(w) for w in self.energy_weights)
@@ -472,11 +477,13 @@ def train_phase1(
         raise DatasetError(msg)
 
     names = list(spec.field_names)
-    unknown = [f for f in config.policy_ignored_fields if f not in names]
-    if unknown:
-        msg = f"policy_ignored_fields {unknown} are not StateSpec fields"
-        raise ConfigError(msg)
+    for key in ("policy_ignored_fields", "policy_fine_fields"):
+        unknown = [f for f in getattr(config, key) if f not in names]
+        if unknown:
+            msg = f"{key} {unknown} are not StateSpec fields"
+            raise ConfigError(msg)
     ignored = tuple(names.index(f) for f in config.policy_ignored_fields)
+    fine = tuple(names.index(f) for f in config.policy_fine_fields)
     pol_data = hq_train if config.policy_data == "hq" else d_mix
     if d_dart is not None:
         if d_dart.state_dim != spec.dim or d_dart.action_dim != d_mix.action_dim:
@@ -502,6 +509,8 @@ def train_phase1(
         action_low=config.action_low,
         action_high=config.action_high,
         ignored_inputs=ignored,
+        fine_inputs=fine,
+        fine_scale=config.policy_fine_scale,
     )
     torch.manual_seed(config.seed)
     policy = BuiltinPolicy(pcfg, stats)

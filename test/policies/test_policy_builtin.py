@@ -155,3 +155,20 @@ def test_ignored_inputs_hide_state_dims() -> None:
     assert "in_mask" not in pol.state_dict()  # rebuilt from the config, older checkpoints still load
     with pytest.raises(PolicyConfigError):
         PolicyConfig(5, ignored_inputs=(5,))
+
+
+def test_fine_inputs_resolve_small_relative_errors() -> None:
+    torch.manual_seed(0)
+    cfg = PolicyConfig(4, horizon=H, n_components=2, hidden=(16,), text_dim=8, fine_inputs=(2,), fine_scale=0.02)
+    pol = BuiltinPolicy(cfg)
+    assert pol.trunk.net[0].in_features == 4 + 1 + pol.encoder.out_dim  # one extra squashed copy
+    s = torch.zeros(2, 4)
+    s[1, 2] = 0.01  # 1 cm: tanh(0.5) = 0.46 in the fine copy
+    x_mu = pol.distribution(s, ["go", "go"])[1]
+    assert not torch.allclose(x_mu[0], x_mu[1])
+    assert PolicyConfig.from_dict(cfg.to_dict()).fine_inputs == (2,)
+    assert PolicyConfig.from_dict({k: v for k, v in cfg.to_dict().items() if k != "fine_inputs"}).fine_inputs == ()
+    with pytest.raises(PolicyConfigError):
+        PolicyConfig(4, fine_inputs=(4,))
+    with pytest.raises(PolicyConfigError):
+        PolicyConfig(4, fine_inputs=(1,), fine_scale=0.0)
