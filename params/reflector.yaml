@@ -19,5 +19,9 @@ reflector:
     fallback: "relax"
     # multiply the checkpoint's tau_E [0.01, 100.0]
     tau_e_scale: 1.0
+    # guidance from the rule reflector or the learned R_omega of `train phase2` (one of: rule, learned)
+    reflector: "rule"
+    # train phase2 output folder (reflector.pt, policy.pt) used when reflector is learned
+    reflector_path: "models/reflector"
     # configure (load the models) and activate on start (no lifecycle manager needed)
     autostart: true

@@ -46,6 +46,8 @@ class FailureRecord:
     sim_state: np.ndarray
     diagnostic_names: list[str]
     diagnostics: np.ndarray
+    layout_digest: str = ""  # StateSpec digest of s_t (Phase II refuses another layout)
+    s_next: np.ndarray | None = None  # (D,) observed s_{t+1} (checks a restored replay of the step)
 
 
 @dataclass
@@ -66,18 +68,24 @@ class ReplayReport:
                 "transitions_per_s": round(self.transitions / self.wall_s, 1) if self.wall_s else None}
 
 
-def is_failure(rec: dict[str, Any], tau_delta: float | None) -> bool | None:
-    """Whether a Transition is a failure: recorded ||delta|| > tau_delta (None when it was not scored)."""
+def is_failure(rec: dict[str, Any], tau_delta: float | None, flagged: bool = False) -> bool | None:
+    """Whether a Transition is a failure: recorded ||delta|| > tau_delta (None when it was not scored).
+
+    flagged: the recorded discrepancy verdict instead (global norm or any calibrated block, the test
+    that triggers the reflector at run time), so D_fail holds the contexts the reflector will see.
+    """
     norm = float(rec["delta_norm"])
     tau = float(rec["tau_delta"]) if tau_delta is None else float(tau_delta)
     if math.isnan(norm) or math.isnan(tau) or len(rec["delta"]) == 0:
         return None
+    if flagged:
+        return bool(rec["discrepancy"])
     return norm > tau
 
 
 def iter_failures(
     bags: Iterable[Path], tau_delta: float | None = None, report: ReplayReport | None = None,
-    repair: bool = False, progress: Any = None,
+    repair: bool = False, progress: Any = None, *, flagged: bool = False,
 ) -> Iterator[FailureRecord]:
     """Stream the failures of every bag (tau_delta None = the tolerance recorded with each step)."""
     from physreflect_ros.bag.plain import from_rosbags
@@ -102,7 +110,7 @@ def iter_failures(
                 rep.transitions += 1
                 if progress is not None:
                     progress.update(1)
-                verdict = is_failure(rec, tau_delta)
+                verdict = is_failure(rec, tau_delta, flagged)
                 if verdict is None:
                     rep.unscored += 1
                     continue
@@ -134,6 +142,8 @@ def _record(rec: dict[str, Any], bag: Path, topic: str, log_time: int, tau: floa
         sim_state=np.asarray(rec["sim_state"], dtype=np.float64),
         diagnostic_names=list(rec["diagnostic_names"]),
         diagnostics=np.asarray(rec["diagnostics"], dtype=np.float32),
+        layout_digest=str(rec.get("layout_digest", "")),
+        s_next=np.asarray(rec["s_next"], dtype=np.float32),
     )
 
 
@@ -190,6 +200,8 @@ class ShardWriter:
             sim_state=sim_arr,
             diagnostic_names=np.array(b[0].diagnostic_names),
             diagnostics=np.stack([_diag(r, b[0].diagnostic_names) for r in b]),
+            layout_digest=np.array([r.layout_digest for r in b]),
+            s_next=np.stack([r.s_next if r.s_next is not None else np.full_like(r.s_t, np.nan) for r in b]),
         )
         self.shards.append(path.name)
         self.buffer = []
@@ -207,7 +219,7 @@ def _diag(rec: FailureRecord, names: list[str]) -> np.ndarray:
 
 def build_d_fail(
     paths: Iterable[str | Path], out: Path, *, tau_delta: float | None = None, repair: bool = False,
-    shard_size: int = 5000, progress: bool = True,
+    shard_size: int = 5000, progress: bool = True, flagged: bool = False,
 ) -> ReplayReport:
     """Replay bags into D_fail under `out` (shards + index.jsonl + report.json)."""
     from tqdm import tqdm
@@ -223,7 +235,7 @@ def build_d_fail(
     t0 = time.perf_counter()
     bar = tqdm(desc="replay", unit=" transitions", disable=not progress, dynamic_ncols=True)
     try:
-        for rec in iter_failures(bags, tau_delta, report, repair=repair, progress=bar):
+        for rec in iter_failures(bags, tau_delta, report, repair=repair, progress=bar, flagged=flagged):
             writer.add(rec)
             bar.set_postfix(failures=report.failures, refresh=False)
     finally:

@@ -42,6 +42,9 @@ def register(subparsers: Any) -> None:
     p.set_defaults(mode="in_process")
     p.add_argument("--out", required=True, type=Path, help="output folder, e.g. results/NAME (resumed if it exists)")
     p.add_argument("--models", type=Path, default=Path("models"), help="folder with full/ and ct/ checkpoints")
+    p.add_argument("--reflector", type=Path, default=None,
+                   help="`train phase2` output folder: variants that reflect use its learned reflector and "
+                        "guidance-conditioned policy (default: the rule reflector)")
     p.add_argument("--max-steps", type=int, default=0, help="step cap per episode (default 0 = the task's own)")
     p.add_argument("--no-expert", dest="expert", action="store_false",
                    help="leave out the scripted expert's row (upper bound)")
@@ -67,6 +70,8 @@ def canonical_argv(args: argparse.Namespace, tasks: tuple[str, ...], variants: t
             "--max-steps", str(args.max_steps), "--out", str(args.out)]
     if not args.expert:
         argv.append("--no-expert")
+    if args.reflector is not None:
+        argv += ["--reflector", str(args.reflector)]
     if args.mode == "graph":
         argv += ["--episode-timeout", str(args.episode_timeout)]
     if args.bootstrap != 10_000:
@@ -99,13 +104,14 @@ def run(args: argparse.Namespace) -> int:
         cfg = runner.EvalConfig(tasks=tasks, variants=variants, seeds=seeds, episodes=args.episodes, out=args.out,
                                 models=args.models, disturb=args.disturb, max_steps=args.max_steps,
                                 workers=args.workers, mode=args.mode, expert=args.expert,
-                                episode_timeout_s=args.episode_timeout, domain_id=args.domain_id, argv=argv)
+                                episode_timeout_s=args.episode_timeout, domain_id=args.domain_id, argv=argv,
+                                reflector=args.reflector)
     except EvalConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     code = 0
     try:
-        hashes = runner.checkpoint_hashes(cfg.models, cfg.checkpoint_kinds())
+        hashes = runner.checkpoint_hashes(cfg.models, cfg.checkpoint_kinds(), cfg.reflector)
         if args.report_only:
             records = runner.load_records(cfg)
             if not records:

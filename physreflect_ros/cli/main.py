@@ -19,6 +19,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "demo",
     "sim",
     "collect",
+    "collect_failures",
     "train",
     "launch",
     "run",

@@ -16,6 +16,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder (must be new or empty)")
     p.add_argument("--tau-delta", type=float, default=None,
                    help="tolerance on the recorded ||delta|| (default: the tau_delta recorded with each step)")
+    p.add_argument("--flagged", action="store_true",
+                   help="take the recorded discrepancy verdict (global norm or any state block over its tolerance, "
+                        "what triggers the reflector) instead of the global ||delta|| > tau_delta alone")
     p.add_argument("--repair", action="store_true", help="finalize killed/truncated bags in place first")
     p.add_argument("--shard-size", type=int, default=5000, help="records per npz shard (bounds memory)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -54,9 +57,12 @@ def run(args: argparse.Namespace) -> int:
     if args.tau_delta is not None and not args.tau_delta >= 0:
         print(f"error: --tau-delta must be >= 0, got {args.tau_delta}", file=sys.stderr)
         return 2
+    if args.flagged and args.tau_delta is not None:
+        print("error: --flagged uses the recorded verdict; it cannot be combined with --tau-delta", file=sys.stderr)
+        return 2
     try:
         report = build_d_fail(args.paths, args.out, tau_delta=args.tau_delta, repair=args.repair,
-                              shard_size=args.shard_size, progress=not args.no_progress)
+                              shard_size=args.shard_size, progress=not args.no_progress, flagged=args.flagged)
     except BagError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -1,4 +1,4 @@
-"""`physreflect train ...`: Phase I training, toy datasets and the E_feas latency benchmark.
+"""`physreflect train ...`: Phase I training, Phase II (cli/train_phase2.py), toy datasets and the E_feas benchmark.
 
 Heavy imports (torch, the core package) happen inside each command so `physreflect --help` stays fast.
 """
@@ -18,7 +18,7 @@ def register(subparsers: Any) -> None:
     """Add the `train` parser and its nested subcommands."""
     p = subparsers.add_parser(
         "train",
-        help="train the feasibility backbone and policy (Algorithm 1, Phase I)",
+        help="train the feasibility backbone and policy (Algorithm 1, Phase I) and the reflector (Phase II)",
         description="Training, dataset and benchmark tools of the PhysReflect core.",
     )
     sub = p.add_subparsers(dest="train_command", metavar="SUBCOMMAND")
@@ -104,6 +104,10 @@ def register(subparsers: Any) -> None:
     )
     bench.add_arguments(b)
     b.set_defaults(func=bench.run_from_args)
+
+    from physreflect_ros.cli import train_phase2
+
+    train_phase2.add_parsers(sub)
 
 
 def _phase1(args: argparse.Namespace) -> int:

@@ -28,7 +28,7 @@ from physreflect_ros.core.errors import CheckpointError, ConfigError, DatasetErr
 from physreflect_ros.core.guidance import TOKENS
 from physreflect_ros.core.normalization import NormStats
 from physreflect_ros.core.reflection import Discrepancy, Reflection
-from physreflect_ros.core.state_spec import StateSpec
+from physreflect_ros.core.state_spec import StateSpec, StateSpecError
 
 FORMAT = "physreflect.reflector"
 
@@ -45,11 +45,22 @@ class Phase2Config:
     batch_size: int = 128
     weight_decay: float = 1e-4
     holdout_fraction: float = 0.2
+    # joint Phase II (core.phase2_training): L_ref = lambda_text L_text + lambda_act L_act (+ lambda_keep L_keep)
+    lambda_text: float = 1.0
+    lambda_act: float = 1.0
+    lambda_keep: float = 1.0  # NLL of the original policy's own unguided samples: guidance must not erase l
+    policy_lr: float = 1e-4
+    keep_samples: int = 2048  # states whose unguided samples anchor the policy
+    class_weights: bool = True  # inverse-frequency weights in L_text (teachers' labels are skewed)
 
     def __post_init__(self) -> None:
         self.hidden = tuple(int(h) for h in self.hidden)
         if not self.hidden or min(self.hidden) < 1 or self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
             msg = f"Phase2Config has a bad value: {self}"
+            raise ConfigError(msg)
+        if min(self.lambda_text, self.lambda_act, self.lambda_keep) < 0 or self.policy_lr <= 0 or self.keep_samples < 0:
+            msg = (f"Phase2Config: lambdas must be >= 0, policy_lr > 0 and keep_samples >= 0, got "
+                   f"{self.lambda_text}, {self.lambda_act}, {self.lambda_keep}, {self.policy_lr}, {self.keep_samples}")
             raise ConfigError(msg)
         if not 0.0 < self.holdout_fraction < 0.9:
             msg = f"Phase2Config.holdout_fraction must be in (0, 0.9), got {self.holdout_fraction}"
@@ -122,6 +133,7 @@ class LabelledFailures:
     instructions: list[str]
     labels: list[str]  # vocabulary tokens
     groups: np.ndarray  # (N,)
+    rows: np.ndarray | None = None  # (N,) rows of D_fail these came from
 
 
 def train_reflector(
@@ -187,15 +199,28 @@ def train_reflector(
     res = Phase2Result(int(train.sum()), int(test.sum()), acc, hacc, per_token, label_counts, majority,
                        time.perf_counter() - t0)
     out.mkdir(parents=True, exist_ok=True)
-    torch.save({
-        "format": FORMAT, "tokens": list(TOKENS), "state_spec": spec.to_dict(), "state_digest": spec.digest,
-        "action_dim": int(actions.shape[1]), "config": {k: list(v) if isinstance(v, tuple) else v
-                                                        for k, v in asdict(config).items()},
-        "norm_stats": stats.to_dict(), "delta_scale": [float(x) for x in delta_scale],
-        "state_dict": net.state_dict(), "metrics": asdict(res),
-    }, out / "reflector.pt")
+    save_reflector(out / "reflector.pt", net, spec=spec, action_dim=int(actions.shape[1]), config=config,
+                   stats=stats, delta_scale=delta_scale, metrics=asdict(res))
     (out / "metrics.json").write_text(json.dumps({**asdict(res), "history": history}, indent=2))
     return res
+
+
+def save_reflector(
+    path: Path, net: ReflectorNet, *, spec: StateSpec, action_dim: int, config: Phase2Config, stats: NormStats,
+    delta_scale: Sequence[float], metrics: dict[str, Any],
+) -> Path:
+    """Write R_omega as LearnedReflector reads it (plain data and tensors: torch.load(weights_only=True))."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({
+        "format": FORMAT, "tokens": list(TOKENS), "state_spec": spec.to_dict(), "state_digest": spec.digest,
+        "action_dim": int(action_dim), "config": {k: list(v) if isinstance(v, tuple) else v
+                                                  for k, v in asdict(config).items()},
+        "norm_stats": stats.to_dict(), "delta_scale": [float(x) for x in delta_scale],
+        "state_dict": net.state_dict(), "metrics": json.loads(json.dumps(metrics, default=float)),
+    }, tmp)
+    tmp.replace(path)
+    return path
 
 
 class LearnedReflector:
@@ -211,14 +236,17 @@ class LearnedReflector:
         if data.get("format") != FORMAT:
             msg = f"{p} is not a reflector checkpoint (format {data.get('format')!r})"
             raise CheckpointError(msg)
-        spec.check_same(StateSpec.from_dict(data["state_spec"]), "reflector state")
+        try:
+            spec.check_same(StateSpec.from_dict(data["state_spec"]), "reflector state")
+        except StateSpecError as exc:
+            msg = f"refusing {p}: {exc}"
+            raise CheckpointError(msg) from exc
         if list(data["tokens"]) != list(TOKENS):
             msg = f"{p} was trained on another guidance vocabulary: {data['tokens']}"
             raise CheckpointError(msg)
         c = data["config"]
-        cfg = Phase2Config(seed=int(c["seed"]), hidden=tuple(int(h) for h in c["hidden"]), text_dim=int(c["text_dim"]),
-                           epochs=int(c["epochs"]), lr=float(c["lr"]), batch_size=int(c["batch_size"]),
-                           weight_decay=float(c["weight_decay"]), holdout_fraction=float(c["holdout_fraction"]))
+        # the architecture is all a loaded net needs; training-only keys may come and go between versions
+        cfg = Phase2Config(hidden=tuple(int(h) for h in c["hidden"]), text_dim=int(c["text_dim"]))
         self.net = ReflectorNet(spec.dim, int(data["action_dim"]), cfg, NormStats.from_dict(data["norm_stats"]),
                                 data["delta_scale"])
         self.net.load_state_dict(data["state_dict"])
@@ -237,7 +265,7 @@ class LearnedReflector:
 
 
 def load_d_fail(folder: str | Path) -> dict[str, Any]:
-    """The shards written by `physreflect replay` concatenated (arrays) plus their index rows."""
+    """The shards written by `physreflect replay` concatenated (arrays; sim_state a list) plus their index rows."""
     root = Path(folder)
     shards = sorted(root.glob("part_*.npz"))
     if not shards:
@@ -245,6 +273,7 @@ def load_d_fail(folder: str | Path) -> dict[str, Any]:
         raise DatasetError(msg)
     parts: dict[str, list[np.ndarray]] = {}
     names: list[str] | None = None
+    sim_states: list[np.ndarray] = []
     for sh in shards:
         with np.load(sh) as z:
             shard_names = [str(n) for n in z["diagnostic_names"]]
@@ -257,8 +286,17 @@ def load_d_fail(folder: str | Path) -> dict[str, Any]:
             for key in ("s_t", "a_fail", "delta", "instruction", "task", "episode_id", "step_id"):
                 parts.setdefault(key, []).append(z[key])
             parts.setdefault("diagnostics", []).append(diag)
+            n_rows = len(z["s_t"])
+            digests = z["layout_digest"] if "layout_digest" in z else np.full(n_rows, "")
+            parts.setdefault("s_next", []).append(z["s_next"] if "s_next" in z else np.full_like(z["s_t"], np.nan))
+            parts.setdefault("layout_digest", []).append(digests.astype(str))
+            # shards pad the per-task state sizes with NaN to one width: cut each back to its own size
+            for row in z["sim_state"] if "sim_state" in z else np.zeros((n_rows, 0)):
+                ok = np.flatnonzero(~np.isnan(row))
+                sim_states.append(row[: ok[-1] + 1] if ok.size else np.zeros(0))
     out: dict[str, Any] = {k: np.concatenate(v) for k, v in parts.items()}
     out["diagnostic_names"] = names or []
+    out["sim_state"] = sim_states
     rows = [json.loads(line) for line in (root / "index.jsonl").read_text().splitlines()]
     out["bag"] = np.array([r["bag"] for r in rows])
     return out
@@ -282,4 +320,4 @@ def label_failures(d_fail: dict[str, Any], teacher: Any, spec: StateSpec) -> Lab
     idx = np.asarray(keep, dtype=np.int64)
     groups = np.array([f"{d_fail['bag'][i]}#{int(d_fail['episode_id'][i])}" for i in idx])
     return LabelledFailures(d_fail["s_t"][idx], d_fail["a_fail"][idx], d_fail["delta"][idx],
-                            [str(x) for x in d_fail["instruction"][idx]], labels, groups)
+                            [str(x) for x in d_fail["instruction"][idx]], labels, groups, idx)

@@ -44,13 +44,14 @@ def _run_launch(task: str, variant: str, jobs: list[Job], cfg: EvalConfig, *,
     from physreflect_msgs.msg import Transition
 
     from physreflect_ros.graph.launcher import Launcher, LaunchError
-    from physreflect_ros.graph.specs import graph_specs
+    from physreflect_ros.graph.specs import DECISION_NODES, graph_specs
     from physreflect_ros.nodes.common import RELIABLE_QOS, Topics, subscribe
     from physreflect_ros.nodes.episode_client import EpisodeClient, GraphTimeout
 
     # no recorder: the records go to episodes.jsonl, and 100 episodes of bags would be gigabytes
+    learned: dict[str, Any] = {"reflector": "learned", "reflector_path": str(cfg.reflector)} if cfg.reflector else {}
     specs = graph_specs(task=task, variant=variant, models_dir=cfg.models, disturbances=cfg.disturb,
-                        record=False)
+                        record=False, overrides={n: learned for n in DECISION_NODES} if learned else None)
     log_dir = Path(cfg.out) / "graph_logs" / f"{task}_{variant}"
     launcher = Launcher(specs, log_dir=log_dir, domain_id=cfg.domain_id, on_death="stop", echo=log)
     log(f"[eval] graph for {task}/{variant}: {len(specs)} nodes, ROS_DOMAIN_ID={launcher.domain_id}, "

@@ -47,7 +47,7 @@ CONFIG_FILE = "config.json"
 SESSIONS_FILE = "sessions.jsonl"
 MODES = ("in_process", "graph")
 # settings that change what an episode does: a resumed run must match them exactly
-FINGERPRINT_KEYS = ("disturb", "max_steps", "mode", "record_version")
+FINGERPRINT_KEYS = ("disturb", "max_steps", "mode", "record_version", "reflector")
 Log = Callable[[str], None]
 
 
@@ -94,9 +94,12 @@ class EvalConfig:
     episode_timeout_s: float = 300.0  # graph mode: seconds one episode may take
     domain_id: int | None = None  # graph mode: ROS_DOMAIN_ID (None: this process's own)
     argv: list[str] = field(default_factory=list)
+    # `train phase2` output: variants that reflect use its learned reflector and guidance-conditioned policy
+    reflector: Path | None = None
 
     def __post_init__(self) -> None:
         self.out, self.models = Path(self.out), Path(self.models)
+        self.reflector = None if self.reflector is None else Path(self.reflector)
         bad_tasks = [t for t in self.tasks if t not in TASKS]
         bad_vars = [v for v in self.variants if v not in VARIANTS]
         checks = {
@@ -135,6 +138,7 @@ class EvalConfig:
             "episodes": self.episodes, "out": str(self.out), "models": str(self.models), "disturb": self.disturb,
             "max_steps": self.max_steps, "workers": self.workers, "mode": self.mode, "expert": self.expert,
             "episode_timeout_s": self.episode_timeout_s, "record_version": RECORD_VERSION,
+            "reflector": None if self.reflector is None else str(self.reflector),
         }
 
 
@@ -146,8 +150,9 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def checkpoint_hashes(models: Path, kinds: Sequence[str]) -> dict[str, str]:
-    """sha256 of each checkpoint kind the run loads (a retrained model must not be mixed into a resumed run)."""
+def checkpoint_hashes(models: Path, kinds: Sequence[str], reflector: Path | None = None) -> dict[str, str]:
+    """sha256 of each checkpoint kind the run loads (a retrained model must not be mixed into a resumed run),
+    and of the learned reflector's files when one is used."""
     from physreflect_ros.core.errors import CheckpointError
     from physreflect_ros.graph.factory import checkpoint_path
 
@@ -157,6 +162,15 @@ def checkpoint_hashes(models: Path, kinds: Sequence[str]) -> dict[str, str]:
             out[kind] = _sha256(checkpoint_path(models, kind))
         except CheckpointError as exc:
             raise EvalConfigError(str(exc)) from None
+    if reflector is not None:
+        rdir = reflector if reflector.is_dir() else reflector.parent
+        rfile = reflector if reflector.is_file() else rdir / "reflector.pt"
+        if not rfile.is_file():
+            msg = f"--reflector {reflector}: no reflector.pt there (train one with `physreflect train phase2`)"
+            raise EvalConfigError(msg)
+        out["reflector"] = _sha256(rfile)
+        if (rdir / "policy.pt").is_file():
+            out["guided_policy"] = _sha256(rdir / "policy.pt")
     return out
 
 
@@ -294,17 +308,17 @@ def build_record(job: Job, cfg_d: Mapping[str, Any], *, success: bool, failed: b
     return rec
 
 
-_CONTROLLERS: dict[tuple[str, str], Any] = {}
+_CONTROLLERS: dict[tuple[str, str, str], Any] = {}
 
 
-def _controller(models: str, variant: str) -> Any:
+def _controller(models: str, variant: str, reflector: str | None = None) -> Any:
     """This process's controller of a variant, loaded on first use (cache per worker)."""
-    key = (str(models), variant)
+    key = (str(models), variant, str(reflector or ""))
     if key not in _CONTROLLERS:
         from physreflect_ros.core.controller import ExecutionConfig
         from physreflect_ros.graph.factory import load_controller
 
-        _CONTROLLERS[key] = load_controller(models, ExecutionConfig(variant=variant))
+        _CONTROLLERS[key] = load_controller(models, ExecutionConfig(variant=variant), reflector_path=reflector)
     return _CONTROLLERS[key]
 
 
@@ -312,7 +326,7 @@ def run_job(job: Job, cfg_d: Mapping[str, Any]) -> dict[str, Any]:
     """Run one job in this process and return its record."""
     from physreflect_ros.graph.episode import run_episode
 
-    ctrl = None if job.variant == EXPERT else _controller(cfg_d["models"], job.variant)
+    ctrl = None if job.variant == EXPERT else _controller(cfg_d["models"], job.variant, cfg_d.get("reflector"))
     col = StepCollector()
     res = run_episode(job.task, job.sim_seed, source=job.source, controller=ctrl, disturbances=cfg_d["disturb"],
                       episode_id=job.episode, max_steps=cfg_d["max_steps"] or None, sink=col,
@@ -386,7 +400,7 @@ def run_eval(cfg: EvalConfig, *, progress: bool = True, log: Log | None = None) 
     t0 = time.perf_counter()
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     cfg.out.mkdir(parents=True, exist_ok=True)
-    fp = check_resume(cfg.out, fingerprint(cfg, checkpoint_hashes(cfg.models, cfg.checkpoint_kinds())))
+    fp = check_resume(cfg.out, fingerprint(cfg, checkpoint_hashes(cfg.models, cfg.checkpoint_kinds(), cfg.reflector)))
     (cfg.out / CONFIG_FILE).write_text(json.dumps({"fingerprint": fp, "last_config": cfg.to_dict(),
                                                    "argv": cfg.argv}, indent=2) + "\n")
     jobs = cfg.jobs()

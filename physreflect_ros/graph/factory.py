@@ -76,6 +76,21 @@ def controller_from_bundle(
     )
 
 
+def load_phase2(path: str | Path, spec: StateSpec) -> tuple[Reflector, Any]:
+    """(LearnedReflector, guidance-conditioned policy or None) from `train phase2`'s output folder (or reflector.pt)."""
+    from physreflect_ros.core.phase2 import LearnedReflector
+    from physreflect_ros.core.phase2_training import POLICY_FILE, REFLECTOR_FILE, load_guided_policy
+
+    root = Path(path)
+    rfile = root if root.is_file() else root / REFLECTOR_FILE
+    if not rfile.is_file():
+        msg = f"no learned reflector at {rfile} (train one with `physreflect train phase2 --out {root}`)"
+        raise CheckpointError(msg)
+    pfile = rfile.parent / POLICY_FILE
+    policy = load_guided_policy(pfile, spec) if pfile.is_file() else None
+    return LearnedReflector(rfile, spec), policy
+
+
 def load_controller(
     models_dir: str | Path,
     config: ExecutionConfig,
@@ -83,8 +98,19 @@ def load_controller(
     *,
     spec: StateSpec | None = None,
     policy: Any = None,
+    reflector_path: str | Path | None = None,
 ) -> Controller:
-    """Policy + scorer + tau_E + tau_delta of the checkpoint the variant needs (config.variant_cfg.checkpoint_kind)."""
+    """Policy + scorer + tau_E + tau_delta of the checkpoint the variant needs (config.variant_cfg.checkpoint_kind).
+
+    reflector_path (a `train phase2` output folder): for variants that reflect, the LearnedReflector
+    replaces the rule reflector and, unless `policy` is given, the guidance-conditioned policy
+    replaces the checkpoint's; variants without reflection ignore it (the -R ablation keeps the
+    original policy).
+    """
     set_single_thread()
     bundle = load_bundle(models_dir, config.variant_cfg.checkpoint_kind, spec)
+    if reflector_path is not None and config.variant_cfg.reflection and reflector is None:
+        reflector, guided = load_phase2(reflector_path, bundle.state_spec)
+        if policy is None:
+            policy = guided
     return controller_from_bundle(bundle, config, reflector, policy=policy)

@@ -14,6 +14,7 @@ from physreflect_msgs.msg import EpisodeStatus
 from physreflect_ros.nodes.common import LATCHED_QOS, ManagedNode, Param, RejectLog, Topics, subscribe
 
 VARIANTS = ("base", "no_reflection", "no_feasibility", "no_cycle_training", "full")
+REFLECTORS = ("rule", "learned")
 
 DECISION_PARAMS = (
     Param("models_dir", "models", "folder holding full/ and ct/ checkpoints (relative to the working directory)"),
@@ -25,6 +26,10 @@ DECISION_PARAMS = (
     Param("max_resamples", 2, "resampling attempts when min E > tau_E", low=0, high=20),
     Param("fallback", "relax", "what to execute when no attempt is feasible", choices=("relax", "hold")),
     Param("tau_e_scale", 1.0, "multiply the checkpoint's tau_E", low=0.01, high=100.0),
+    Param("reflector", "rule", "guidance from the rule reflector or the learned R_omega of `train phase2`",
+          choices=REFLECTORS),
+    Param("reflector_path", "models/reflector",
+          "train phase2 output folder (reflector.pt, policy.pt) used when reflector is learned"),
     Param("autostart", True, "configure (load the models) and activate on start (no lifecycle manager needed)"),
 )
 
@@ -42,10 +47,15 @@ def execution_config(params: dict[str, Any]) -> Any:
 
 def build_controller(params: dict[str, Any], policy: Any = None) -> Any:
     """The Controller every decision node uses (same factory as the in-process runner); `policy`
-    replaces the checkpoint's built-in policy (a PolicyBackend, e.g. a policy server)."""
+    replaces the checkpoint's built-in policy (a PolicyBackend, e.g. a policy server).
+
+    reflector learned: the reflector node reflects with R_omega and the sampler (built-in policy)
+    samples from the guidance-conditioned policy of the same folder, so both sides agree."""
     from physreflect_ros.graph.factory import load_controller
 
-    return load_controller(Path(params["models_dir"]), execution_config(params), policy=policy)
+    learned = params.get("reflector", "rule") == "learned"
+    return load_controller(Path(params["models_dir"]), execution_config(params), policy=policy,
+                           reflector_path=Path(params["reflector_path"]) if learned else None)
 
 
 class DecisionNode(ManagedNode):

@@ -5,6 +5,10 @@ StepReport (what the arm actually did, outcome, diagnostics, simulator state) an
 states s_t and s_{t+1}. It publishes a Guidance when the variant reflects and the discrepancy
 exceeds tau_delta (Algorithm 2, lines 12-16), then the step's Transition, which also tells
 policy_sampler the token now in force: one record per executed step, the one the bags hold.
+
+Which Reflector maps the failure context to g is the parameter `reflector`: `rule` (the rule
+reflector of core.reflection) or `learned` (R_omega from `physreflect train phase2`, loaded from
+`reflector_path`; the sampler then draws from the guidance-conditioned policy of the same folder).
 """
 
 from __future__ import annotations
@@ -42,6 +46,10 @@ class ReflectorNode(DecisionNode):
     def setup(self) -> None:
         """Load the models (DecisionNode.setup), then create publishers and subscriptions."""
         super().setup()
+        refl = self.controller.reflector
+        self.get_logger().info(
+            f"reflector: {type(refl).__name__ if refl is not None else 'none (variant does not reflect)'}"
+            + (f" from {self.params['reflector_path']}" if self.params["reflector"] == "learned" else ""))
         self.task = ""
         # every well-formed ActionSegment seen per step: the StepReport tells which one the driver ran
         self.segments: dict[tuple[int, int], list[ActionSegment]] = {}
