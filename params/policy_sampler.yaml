@@ -19,6 +19,8 @@ policy_sampler:
     fallback: "relax"
     # multiply the checkpoint's tau_E [0.01, 100.0]
     tau_e_scale: 1.0
+    # which candidate under tau_E: argmin (Algorithm 2) or first_feasible (one of: argmin, first_feasible)
+    selection: "argmin"
     # guidance from the rule reflector or the learned R_omega of `train phase2` (one of: rule, learned)
     reflector: "rule"
     # train phase2 output folder (reflector.pt, policy.pt) used when reflector is learned

@@ -26,7 +26,7 @@ from physreflect_ros.core.energy import EnergyResult
 from physreflect_ros.core.errors import ConfigError
 from physreflect_ros.core.guidance import GuidanceState, augment
 from physreflect_ros.core.reflection import Discrepancy, Reflection, Reflector, RuleReflector, discrepancy
-from physreflect_ros.core.selection import Fallback, SelectionResult, Selector, VariantConfig, variant_config
+from physreflect_ros.core.selection import Fallback, Rule, SelectionResult, Selector, VariantConfig, variant_config
 from physreflect_ros.core.state_spec import StateSpec
 
 
@@ -43,6 +43,7 @@ class ExecutionConfig:
     fallback: str = "relax"
     max_k: int = 128  # cap when guidance raises K
     tau_e_scale: float = 1.0  # multiply the checkpoint's tau_E (1.0 = as calibrated)
+    selection: str = "argmin"  # which feasible candidate: argmin (Algorithm 2) or first_feasible
 
     def __post_init__(self) -> None:
         self.variant_cfg: VariantConfig = variant_config(self.variant)
@@ -57,6 +58,9 @@ class ExecutionConfig:
                 msg = f"ExecutionConfig.{name} is out of range: {getattr(self, name)!r}"
                 raise ConfigError(msg)
         Fallback(self.fallback)
+        if self.selection not in [r.value for r in Rule]:
+            msg = f"ExecutionConfig.selection must be one of {[r.value for r in Rule]}, got {self.selection!r}"
+            raise ConfigError(msg)
 
 
 @dataclass(frozen=True)
@@ -123,7 +127,9 @@ class Controller:
         self.reflector: Reflector | None = None
         if self.variant.reflection and tau_delta is not None:
             self.reflector = reflector or RuleReflector(spec, tau_delta)
-        self.selection_config = self.variant.selection_config(self.tau_e, config.max_resamples, config.fallback)
+        self.selection_config = self.variant.selection_config(
+            self.tau_e, config.max_resamples, config.fallback, config.selection
+        )
         self.guidance = GuidanceState()
         self.episode_seed = 0
         self.instruction = ""

@@ -6,6 +6,12 @@ decides:
   relax - execute the lowest-energy candidate seen over *all* attempts, flagged infeasible
           (the paper's "or relax tau_E": the threshold is relaxed to the best achievable energy);
   hold  - execute a hold segment (zero motion, gripper command supplied by the caller), flagged.
+Which feasible candidate (SelectionConfig.rule):
+  argmin         - the lowest-energy one (the paper's Algorithm 2);
+  first_feasible - the first one in sampling order with E <= tau_E: rejection sampling from the
+                   policy restricted to the feasible set, so the policy's own spread survives. argmin
+                   always picks the most "typical" segment, which works like a temperature near 0;
+                   the built-in policy needs its sampling noise to get past its hesitation points.
 Without feasibility selection (variants base / no_feasibility) the first candidate of the first
 draw is executed; it is still scored when a scorer is given, so its predicted next state is
 available to the discrepancy check.
@@ -34,6 +40,13 @@ class CandidateScorer(Protocol):
     def score(self, state: np.ndarray, candidates: np.ndarray) -> EnergyResult: ...
 
 
+class Rule(enum.StrEnum):
+    """Which candidate under tau_E is executed."""
+
+    ARGMIN = "argmin"
+    FIRST_FEASIBLE = "first_feasible"
+
+
 class Fallback(enum.StrEnum):
     """What to execute when every attempt stayed above tau_E."""
 
@@ -49,9 +62,15 @@ class SelectionConfig:
     max_resamples: int = 2
     fallback: Fallback = Fallback.RELAX
     feasibility: bool = True  # False: execute the first candidate (base / no_feasibility variants)
+    rule: Rule = Rule.ARGMIN
 
     def __post_init__(self) -> None:
         self.fallback = Fallback(self.fallback)
+        try:
+            self.rule = Rule(self.rule)
+        except ValueError:
+            msg = f"SelectionConfig.rule must be one of {[r.value for r in Rule]}, got {self.rule!r}"
+            raise ConfigError(msg) from None
         if math.isnan(self.tau_e) or self.tau_e < 0:
             msg = f"SelectionConfig.tau_e must be >= 0 (inf disables the threshold), got {self.tau_e}"
             raise ConfigError(msg)
@@ -154,6 +173,8 @@ class Selector:
         i = int(np.argmin(e))
         if self._best is None or e[i] < self._best[0]:
             self._best = (float(e[i]), attempt, i, cands[i].copy(), result.predicted_states[i].copy())
+        if self.config.rule is Rule.FIRST_FEASIBLE and e[i] <= self.config.tau_e:
+            i = int(np.nonzero(e <= self.config.tau_e)[0][0])
         if e[i] <= self.config.tau_e:
             self.result = SelectionResult(
                 cands[i].copy(), i, attempt, attempt + 1, self.energies, float(e[i]), True, None,
@@ -256,11 +277,13 @@ class VariantConfig:
             raise ConfigError(msg)
 
     def selection_config(
-        self, tau_e: float, max_resamples: int = 2, fallback: Fallback | str = Fallback.RELAX
+        self, tau_e: float, max_resamples: int = 2, fallback: Fallback | str = Fallback.RELAX,
+        rule: Rule | str = Rule.ARGMIN,
     ) -> SelectionConfig:
         """SelectionConfig implementing this variant."""
         return SelectionConfig(
-            tau_e, max_resamples if self.feasibility_selection else 0, Fallback(fallback), self.feasibility_selection
+            tau_e, max_resamples if self.feasibility_selection else 0, Fallback(fallback), self.feasibility_selection,
+            Rule(rule),
         )
 
 

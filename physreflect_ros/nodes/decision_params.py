@@ -26,6 +26,8 @@ DECISION_PARAMS = (
     Param("max_resamples", 2, "resampling attempts when min E > tau_E", low=0, high=20),
     Param("fallback", "relax", "what to execute when no attempt is feasible", choices=("relax", "hold")),
     Param("tau_e_scale", 1.0, "multiply the checkpoint's tau_E", low=0.01, high=100.0),
+    Param("selection", "argmin", "which candidate under tau_E: argmin (Algorithm 2) or first_feasible",
+          choices=("argmin", "first_feasible")),
     Param("reflector", "rule", "guidance from the rule reflector or the learned R_omega of `train phase2`",
           choices=REFLECTORS),
     Param("reflector_path", "models/reflector",
@@ -41,7 +43,7 @@ def execution_config(params: dict[str, Any]) -> Any:
     return ExecutionConfig(
         variant=params["variant"], k=params["k"], horizon=params["horizon"], execute_steps=params["execute_steps"],
         temperature=params["temperature"], max_resamples=params["max_resamples"], fallback=params["fallback"],
-        tau_e_scale=params["tau_e_scale"],
+        tau_e_scale=params["tau_e_scale"], selection=params["selection"],
     )
 
 

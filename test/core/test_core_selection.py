@@ -133,3 +133,19 @@ def test_config_and_sampler_validation() -> None:
         select_candidate(np.zeros(1), lambda i: np.zeros((2, 7)), FirstActionScorer(), SelectionConfig())
     with pytest.raises(SelectionError, match="no scorer"):
         select_candidate(np.zeros(1), lambda i: np.zeros((1, 2, 7)), None, SelectionConfig())
+
+
+def test_first_feasible_rule_keeps_sampling_order() -> None:
+    # energies 3, 1.2, 0.5, 1.0 with tau_E 1.5: argmin takes index 2, first_feasible index 1
+    cfg = SelectionConfig(tau_e=1.5, rule="first_feasible")
+    _, sample = sampler_of(sets([3.0, 1.2, 0.5, 1.0]))
+    r = select_candidate(np.zeros(1), sample, FirstActionScorer(), cfg)
+    assert (r.index, r.energy, r.feasible) == (1, pytest.approx(1.2), True)
+    _, sample = sampler_of(sets([3.0, 1.2, 0.5, 1.0]))
+    assert select_candidate(np.zeros(1), sample, FirstActionScorer(), SelectionConfig(tau_e=1.5)).index == 2
+    # nothing feasible: resampling and the relax fallback are the same as under argmin
+    _, sample = sampler_of(sets([5.0, 4.0], [3.0, 2.5], [6.0]))
+    r = select_candidate(np.zeros(1), sample, FirstActionScorer(), SelectionConfig(tau_e=1.0, rule="first_feasible"))
+    assert (r.attempt, r.index, r.feasible, r.fallback) == (1, 1, False, Fallback.RELAX)
+    with pytest.raises(ConfigError, match="rule"):
+        SelectionConfig(rule="random")
