@@ -45,6 +45,16 @@ MIX_ROTATION_POLICY = ("expert", "noisy_expert", "policy")
 EPISODE_ID_STRIDE = 100_000
 
 
+def task_list(name: str) -> list[str] | None:
+    """The tasks `--task NAME` names (a task id, or all), or None after printing why not."""
+    if name == "all":
+        return list(TASK_IDS)
+    if name in TASK_IDS:
+        return [name]
+    print(f"error: unknown task {name!r}; known: {', '.join(TASK_IDS)} or all", file=sys.stderr)
+    return None
+
+
 def episode_seed(base: int, task: str, episode: int, kind: str = "hq") -> int:
     """Sim seed of episode `episode` of `task`: a pure function of (base seed, task, episode, kind)."""
     import numpy as np
@@ -170,12 +180,8 @@ def collect(
 
 
 def _collect(args: argparse.Namespace) -> int:
-    if args.task == "all":
-        tasks = list(TASK_IDS)
-    elif args.task in TASK_IDS:
-        tasks = [args.task]
-    else:
-        print(f"error: unknown task {args.task!r}; known: {', '.join(TASK_IDS)} or all", file=sys.stderr)
+    tasks = task_list(args.task)
+    if tasks is None:
         return 2
     if args.episodes < 1:
         print("error: --episodes must be >= 1", file=sys.stderr)

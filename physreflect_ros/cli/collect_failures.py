@@ -27,7 +27,7 @@ import zlib
 from pathlib import Path
 from typing import Any
 
-from physreflect_ros.cli.collect import EPISODE_ID_STRIDE, TASK_IDS
+from physreflect_ros.cli.collect import EPISODE_ID_STRIDE, TASK_IDS, task_list
 
 KIND_CODE_FAILURES = 4  # after collect's hq/mix/eval/dart codes
 VARIANT = "no_reflection"
@@ -145,12 +145,8 @@ def collect_failures_graph(
 
 def run(args: argparse.Namespace) -> int:
     """Check the arguments, collect, print a summary."""
-    if args.task == "all":
-        tasks = list(TASK_IDS)
-    elif args.task in TASK_IDS:
-        tasks = [args.task]
-    else:
-        print(f"error: unknown task {args.task!r}; known: {', '.join(TASK_IDS)} or all", file=sys.stderr)
+    tasks = task_list(args.task)
+    if tasks is None:
         return 2
     if args.episodes < 1 or args.max_steps < 0:
         print(f"error: --episodes must be >= 1 and --max-steps >= 0, got {args.episodes}, {args.max_steps}",

@@ -86,10 +86,10 @@ def canonical_argv(args: argparse.Namespace, tasks: tuple[str, ...], variants: t
 def run(args: argparse.Namespace) -> int:
     """Run (or resume) the evaluation and write the report; 2 for bad arguments, 130 when interrupted."""
     from physreflect_ros.eval import runner
-    from physreflect_ros.eval.errors import EvalConfigError, EvalError, ResumeError
+    from physreflect_ros.eval.errors import EvalConfigError, EvalError, exit_code
     from physreflect_ros.eval.records import TASKS as R_TASKS
     from physreflect_ros.eval.records import VARIANTS as R_VARIANTS
-    from physreflect_ros.eval.report import command_line, write_all
+    from physreflect_ros.eval.report import write_all
     from physreflect_ros.eval.stats import BOOTSTRAP_SEED
 
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
@@ -127,19 +127,12 @@ def run(args: argparse.Namespace) -> int:
                 say(f"[eval] skipped {outcome.bad_lines} unreadable line(s) of episodes.jsonl")
             if outcome.interrupted:
                 code = 130
-    except (EvalConfigError, ResumeError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     except EvalError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return exit_code(exc)
     if not records:
         return code
-    import os
-
-    meta = {"command": command_line(argv), "config": cfg.to_dict(), "checkpoints": hashes,
-            "machine": runner.machine_info(), "git": runner.git_revision(), "sessions": runner.sessions(cfg.out),
-            "cwd": os.getcwd()}
+    meta = runner.run_meta(cfg, argv, hashes)
     doc = write_all(cfg.out, records, meta, n_boot=args.bootstrap,
                     boot_seed=BOOTSTRAP_SEED if args.bootstrap_seed is None else args.bootstrap_seed,
                     recovery_window=args.recovery_window, plots=not args.no_plots)

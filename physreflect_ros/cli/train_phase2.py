@@ -352,12 +352,10 @@ def recovery_summary(records: list[dict[str, Any]], variant: str, window: int) -
 
 def run_phase2_eval(args: argparse.Namespace) -> int:
     """Paired full (learned reflector) vs no_reflection episodes and their recovery rates."""
-    import os
-
     from physreflect_ros.eval import runner
-    from physreflect_ros.eval.errors import EvalConfigError, EvalError, ResumeError
+    from physreflect_ros.eval.errors import EvalConfigError, EvalError, exit_code
     from physreflect_ros.eval.records import TASKS, jsonable
-    from physreflect_ros.eval.report import command_line, write_all
+    from physreflect_ros.eval.report import write_all
     from physreflect_ros.eval.stats import BOOTSTRAP_SEED
 
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
@@ -382,18 +380,13 @@ def run_phase2_eval(args: argparse.Namespace) -> int:
             f"{args.episodes}, disturbances {args.disturb}, reflector {args.reflector}")
         outcome = runner.run_eval(cfg, progress=not args.no_progress, log=say)
         hashes = runner.checkpoint_hashes(cfg.models, cfg.checkpoint_kinds(), cfg.reflector)
-    except (EvalConfigError, ResumeError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     except EvalError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return exit_code(exc)
     records = outcome.records
     if not records:
         return 130 if outcome.interrupted else 1
-    meta = {"command": command_line(argv), "config": cfg.to_dict(), "checkpoints": hashes,
-            "machine": runner.machine_info(), "git": runner.git_revision(), "sessions": runner.sessions(cfg.out),
-            "cwd": os.getcwd()}
+    meta = runner.run_meta(cfg, argv, hashes)
     doc = write_all(cfg.out, records, meta, n_boot=args.bootstrap, boot_seed=BOOTSTRAP_SEED,
                     recovery_window=args.recovery_window, plots=False)
     q2 = next((q for q in doc["results"]["questions"]["q2_reflection"]

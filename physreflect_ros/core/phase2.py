@@ -223,6 +223,19 @@ def save_reflector(
     return path
 
 
+def check_compatible(data: dict[str, Any], p: Path, spec: StateSpec, what: str) -> None:
+    """Refuse a loaded Phase II file (reflector or guided policy) made for another state layout
+    or guidance vocabulary: CheckpointError naming `p` (`what` names the state in the message)."""
+    try:
+        spec.check_same(StateSpec.from_dict(data["state_spec"]), what)
+    except StateSpecError as exc:
+        msg = f"refusing {p}: {exc}"
+        raise CheckpointError(msg) from exc
+    if list(data["tokens"]) != list(TOKENS):
+        msg = f"{p} was trained on another guidance vocabulary: {data['tokens']}"
+        raise CheckpointError(msg)
+
+
 class LearnedReflector:
     """R_omega as a Reflector for the Controller."""
 
@@ -236,14 +249,7 @@ class LearnedReflector:
         if data.get("format") != FORMAT:
             msg = f"{p} is not a reflector checkpoint (format {data.get('format')!r})"
             raise CheckpointError(msg)
-        try:
-            spec.check_same(StateSpec.from_dict(data["state_spec"]), "reflector state")
-        except StateSpecError as exc:
-            msg = f"refusing {p}: {exc}"
-            raise CheckpointError(msg) from exc
-        if list(data["tokens"]) != list(TOKENS):
-            msg = f"{p} was trained on another guidance vocabulary: {data['tokens']}"
-            raise CheckpointError(msg)
+        check_compatible(data, p, spec, "reflector state")
         c = data["config"]
         # the architecture is all a loaded net needs; training-only keys may come and go between versions
         cfg = Phase2Config(hidden=tuple(int(h) for h in c["hidden"]), text_dim=int(c["text_dim"]))

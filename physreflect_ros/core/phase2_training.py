@@ -42,7 +42,7 @@ from physreflect_ros.core.corrective import DRef
 from physreflect_ros.core.errors import CheckpointError, DatasetError
 from physreflect_ros.core.guidance import TOKENS, augment
 from physreflect_ros.core.normalization import NormStats
-from physreflect_ros.core.phase2 import LabelledFailures, Phase2Config, ReflectorNet, save_reflector
+from physreflect_ros.core.phase2 import LabelledFailures, Phase2Config, ReflectorNet, check_compatible, save_reflector
 from physreflect_ros.core.state_spec import StateSpec
 
 POLICY_FORMAT = "physreflect.guided_policy"
@@ -368,7 +368,6 @@ def save_guided_policy(path: Path, policy: Any, spec: StateSpec, metrics: dict[s
 
 def load_guided_policy(path: str | Path, spec: StateSpec) -> Any:
     """The guidance-conditioned policy of `train phase2`; refuses another state layout or vocabulary."""
-    from physreflect_ros.core.state_spec import StateSpecError
     from physreflect_ros.policies.builtin import BuiltinPolicy, PolicyConfig
 
     p = Path(path)
@@ -380,14 +379,7 @@ def load_guided_policy(path: str | Path, spec: StateSpec) -> Any:
     if not isinstance(data, dict) or data.get("format") != POLICY_FORMAT:
         msg = f"{p} is not a guided-policy file (format {data.get('format') if isinstance(data, dict) else None!r})"
         raise CheckpointError(msg)
-    try:
-        spec.check_same(StateSpec.from_dict(data["state_spec"]), f"guided policy {p.name} state")
-    except StateSpecError as exc:
-        msg = f"refusing {p}: {exc}"
-        raise CheckpointError(msg) from exc
-    if list(data["tokens"]) != list(TOKENS):
-        msg = f"{p} was trained on another guidance vocabulary: {data['tokens']}"
-        raise CheckpointError(msg)
+    check_compatible(data, p, spec, f"guided policy {p.name} state")
     pol = BuiltinPolicy(PolicyConfig.from_dict(data["policy_config"]))
     pol.load_state_dict(data["policy_state"])
     return pol.eval()

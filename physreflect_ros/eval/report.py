@@ -256,31 +256,35 @@ def _diff_text(d: Mapping[str, Any], treated: str, reference: str, label: str) -
     return f"{head}: undetermined ({why})."
 
 
-def _answer_q1(q: Sequence[Mapping[str, Any]]) -> list[str]:
+def _answers(q: Sequence[Mapping[str, Any]], answer: Callable[[str, str, Mapping[str, Any]], list[str]]) -> list[str]:
+    """The lines answering one question: per comparison `answer(treated, reference, metrics)`, or a
+    note when the run lacks one of its variants."""
     lines = []
     for item in q:
         t, r = item["treated"], item["reference"]
         if item["missing"]:
             lines.append(f"- {t} vs {r}: not answered, the run does not include both variants.")
             continue
-        m = item["metrics"]
-        word = {"lower": "reduced", "higher": "increased", "not significant": "made no measurable difference to",
-                "undetermined": "could not be assessed (no CI) on"}[m["above_tau_e_rate"]["verdict"]]
-        s = f"Feasibility selection ({t} vs {r}) {word} the share of executed segments above tau_E"
-        lines.append(f"- {s}.")
-        lines += [f"  - {_diff_text(m[k], t, r, m[k]['label'])}"
-                  for k in ("above_tau_e_rate", "clamped_rate", "failed_rate", "success")]
+        lines += answer(t, r, item["metrics"])
     return lines
 
 
+def _diff_lines(m: Mapping[str, Any], t: str, r: str, keys: Sequence[str]) -> list[str]:
+    return [f"  - {_diff_text(m[k], t, r, m[k]['label'])}" for k in keys]
+
+
+def _answer_q1(q: Sequence[Mapping[str, Any]]) -> list[str]:
+    def answer(t: str, r: str, m: Mapping[str, Any]) -> list[str]:
+        word = {"lower": "reduced", "higher": "increased", "not significant": "made no measurable difference to",
+                "undetermined": "could not be assessed (no CI) on"}[m["above_tau_e_rate"]["verdict"]]
+        s = f"Feasibility selection ({t} vs {r}) {word} the share of executed segments above tau_E"
+        return [f"- {s}.", *_diff_lines(m, t, r, ("above_tau_e_rate", "clamped_rate", "failed_rate", "success"))]
+
+    return _answers(q, answer)
+
+
 def _answer_q2(q: Sequence[Mapping[str, Any]]) -> list[str]:
-    lines = []
-    for item in q:
-        t, r = item["treated"], item["reference"]
-        if item["missing"]:
-            lines.append(f"- {t} vs {r}: not answered, the run does not include both variants.")
-            continue
-        m = item["metrics"]
+    def answer(t: str, r: str, m: Mapping[str, Any]) -> list[str]:
         rec, succ = m["recovery_rate"], m["success_after_discrepancy"]
         better = [k for k, d in (("recovery", rec), ("success after a discrepancy", succ)) if d["verdict"] == "higher"]
         worse = [k for k, d in (("recovery", rec), ("success after a discrepancy", succ)) if d["verdict"] == "lower"]
@@ -294,29 +298,25 @@ def _answer_q2(q: Sequence[Mapping[str, Any]]) -> list[str]:
             s = f"Reflection ({t} vs {r}): the effect on recovery could not be assessed (no CI)"
         else:
             s = f"Reflection ({t} vs {r}) showed no measurable effect on recovery after a detected discrepancy"
-        lines.append(f"- {s}.")
-        lines += [f"  - {_diff_text(m[k], t, r, m[k]['label'])}"
-                  for k in ("success_after_discrepancy", "recovery_rate", "repeat_rate")]
-    return lines
+        return [f"- {s}.", *_diff_lines(m, t, r, ("success_after_discrepancy", "recovery_rate", "repeat_rate"))]
+
+    return _answers(q, answer)
 
 
 def _answer_q3(q: Sequence[Mapping[str, Any]], success: Mapping[str, Any]) -> list[str]:
-    lines = []
-    for item in q:
-        t, r = item["treated"], item["reference"]
-        if item["missing"]:
-            lines.append(f"- {t} vs {r}: not answered, the run does not include both variants.")
-            continue
-        d = item["metrics"]["success"]
+    def answer(t: str, r: str, m: Mapping[str, Any]) -> list[str]:
+        d = m["success"]
         word = {"higher": "improved", "lower": "reduced", "not significant": "did not measurably change",
                 "undetermined": "could not be compared on"}[d["verdict"]]
-        lines.append(f"- The combination ({t} vs {r}) {word} average task success.")
-        lines.append(f"  - {_diff_text(d, t, r, 'average episode success over tasks')}")
+        lines = [f"- The combination ({t} vs {r}) {word} average task success.",
+                 f"  - {_diff_text(d, t, r, 'average episode success over tasks')}"]
         base = success.get(r, {}).get(AVERAGE, {}).get("rate", math.nan)
         if isinstance(base, float) and not math.isnan(base) and base < 0.15:
             lines.append(f"- Caveat: {r} succeeds in {_pct(base)}% of episodes on average; near the floor "
                          "a difference is hard to detect and a non-significant result is weak evidence either way.")
-    return lines
+        return lines
+
+    return _answers(q, answer)
 
 
 def _cell(c: Mapping[str, Any]) -> str:

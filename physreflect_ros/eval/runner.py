@@ -226,6 +226,15 @@ def machine_info() -> dict[str, Any]:
     return info
 
 
+def run_meta(cfg: EvalConfig, argv: Sequence[str], checkpoints: dict[str, str]) -> dict[str, Any]:
+    """What results.json and report.md say about the run: the command, its config and checkpoints,
+    the machine, the git revision, the sessions logged in the output folder, the working directory."""
+    from physreflect_ros.eval.report import command_line
+
+    return {"command": command_line(argv), "config": cfg.to_dict(), "checkpoints": checkpoints,
+            "machine": machine_info(), "git": git_revision(), "sessions": sessions(cfg.out), "cwd": os.getcwd()}
+
+
 def git_revision(root: Path | None = None) -> dict[str, Any]:
     """HEAD commit and whether the tree had local changes (read-only git calls; empty outside a checkout)."""
     import subprocess

@@ -43,14 +43,13 @@ from trajectory_msgs.msg import JointTrajectory
 
 from physreflect_ros.graph.records import diagnostics_arrays
 from physreflect_ros.msgconv import as_array
+from physreflect_ros.nodes.arm_episode import ArmEpisodeNode
 from physreflect_ros.nodes.common import (
     COMMAND_QOS,
     LATCHED_QOS,
     RELIABLE_QOS,
     SENSOR_QOS,
-    ManagedNode,
     Param,
-    RejectLog,
     Topics,
     advertise,
     run_node,
@@ -65,7 +64,7 @@ from physreflect_ros.robot.contract import (
     TRAJECTORY_TOPIC,
     gripper_command,
 )
-from physreflect_ros.robot.segments import ACTION_LIMIT, check_segment
+from physreflect_ros.robot.segments import ACTION_LIMIT
 from physreflect_ros.sim.physics import FINGER_JOINTS
 
 # ACTION_LIMIT (robot/segments.py): the bounds a command must respect to run at all (m, rad); the
@@ -98,27 +97,16 @@ PARAMS = (
 )
 
 
-class ArmDriver(ManagedNode):
+class ArmDriver(ArmEpisodeNode):
     """Lifecycle node owning the simulated arm (allocated in on_configure, freed in on_cleanup)."""
 
     def __init__(self, node_name: str = "arm_driver") -> None:
         super().__init__(node_name, PARAMS)
         self.env: Any = None
-        self.episode_id: int | None = None
-        self.seed = 0
-        self.task = str(self.params["task"])
-        self.expected_step = 0
-        self.active = False
-        self.holding = ""
-        self.last_command = time.monotonic()
-        self.rejects = RejectLog(self)
         self.executed = 0
         self.stage_events: list[str] = []
         self._camera_ok = True
         self.success = False
-        self.resample_count = 0
-        self.reflection_count = 0
-        self._last_token = ""
         self.trajectory_mode = self.params["interface"] == "trajectory"
         # interface trajectory: the validated segment waiting for its trajectory, and the reverse
         self.pending_segment: tuple[ActionSegment, np.ndarray] | None = None
@@ -195,9 +183,7 @@ class ArmDriver(ManagedNode):
         self.holding = ""
         self.stage_events = []
         self.success = False
-        self.resample_count = 0
-        self.reflection_count = 0
-        self._last_token = ""
+        self.reset_counts()
         self.pending_segment = None
         self.trajectories = []
         self._gripper = float(self.env.gripper_cmd)
@@ -211,35 +197,12 @@ class ArmDriver(ManagedNode):
     def _reject(self, kind: str, reason: str) -> None:
         self.rejects(kind, reason)
 
-    def _validate(self, msg: ActionSegment) -> tuple[np.ndarray | None, str]:
-        # the message itself first (so a malformed command is named for what is wrong with it),
-        # then whether it applies to the running episode and the step the driver waits for
-        acts, why = check_segment(np.asarray(msg.actions), msg.horizon, msg.action_dim, msg.execute_steps)
-        if acts is None:
-            return None, why
-        if not self.active or self.env is None:
-            return None, f"no episode is running (command for episode {msg.episode_id})"
-        if msg.episode_id != self.episode_id:
-            return None, f"unknown episode id {msg.episode_id} (running {self.episode_id})"
-        if msg.step_id != self.expected_step:
-            return None, f"step id {msg.step_id} is not the expected {self.expected_step}"
-        return acts, ""
-
     def _on_action(self, msg: ActionSegment) -> None:
-        acts, why = self._validate(msg)
+        acts, why = self.check_command(msg, self.active and self.env is not None)
         if acts is None:
             self._reject("action_segment", why)
             return
-        self.last_command = time.monotonic()
-        # counted from the commands themselves (subscribing to Transition for this cost the driver
-        # a third of its CPU): resamples behind each segment, and guidance tokens as they take effect
-        self.resample_count += max(0, int(msg.attempts) - 1)
-        if msg.guidance_token and msg.guidance_token != self._last_token:
-            self.reflection_count += 1
-        self._last_token = msg.guidance_token
-        if self.holding:
-            self.get_logger().info("commands resumed: leaving hold")
-            self.holding = ""
+        self.accept_command(msg, "commands")
         if msg.hold:
             acts = np.zeros((1, 7))
             acts[0, 6] = self.env.gripper_cmd
@@ -424,20 +387,13 @@ class ArmDriver(ManagedNode):
         self.pub_obs.publish(m)
 
     def _publish_status(self, event: int, reason: str = "") -> None:
-        s = EpisodeStatus()
-        s.header.stamp = stamp_now(self)
-        s.episode_id, s.event, s.seed, s.task = self.episode_id or 0, event, self.seed, self.task
-        s.step_id = self.expected_step
+        s = self.new_status(event, reason)
         if self.env is not None:
             s.instruction = self.env.instruction
             s.stage_names = list(self.env.stages)
             s.stages_done = [i < self.env.completed for i in range(len(self.env.stages))]
             s.stage_index = int(self.env.completed)
             s.success = self.success
-        s.done = not self.active
-        s.termination_reason = reason
-        s.driver_state = self.holding or ("running" if self.active else "idle")
-        s.resample_count, s.reflection_count = self.resample_count, self.reflection_count
         s.disturbances_fired = [e for e in self.stage_events if not e.startswith("stage")]
         self.pub_status.publish(s)
 

@@ -48,15 +48,14 @@ from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from physreflect_ros.msgconv import as_array
+from physreflect_ros.nodes.arm_episode import ArmEpisodeNode
 from physreflect_ros.nodes.common import (
     COMMAND_QOS,
     LATCHED_QOS,
     RELIABLE_QOS,
     SENSOR_QOS,
-    ManagedNode,
     Param,
     ParameterError,
-    RejectLog,
     Topics,
     advertise,
     run_node,
@@ -162,12 +161,11 @@ def _duration(seconds: float) -> Duration:
     return Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
-class TrajectoryBridge(ManagedNode):
+class TrajectoryBridge(ArmEpisodeNode):
     """ActionSegment -> JointTrajectory (or PoseStamped targets), joint_states + wrench -> ArmObservation."""
 
     def __init__(self, node_name: str = "trajectory_bridge") -> None:
         super().__init__(node_name, PARAMS)
-        self.rejects = RejectLog(self)
         self.managed = self.params["episode_manager"] == "bridge"
         self.cartesian = self.params["command_mode"] == "cartesian"
         self.joint_names = tuple(self.params["joint_names"])
@@ -183,22 +181,14 @@ class TrajectoryBridge(ManagedNode):
         self._js_seq = 0
         self.wrench: tuple[np.ndarray, np.ndarray, str] | None = None
         self.objects: tuple[np.ndarray, np.ndarray] | None = None
-        # episode bookkeeping (ours when managed, mirrored from EpisodeStatus when external)
-        self.episode_id: int | None = None
-        self.active = False
-        self.expected_step = 0
-        self.seed = 0
-        self.task = str(self.params["task"])
+        # episode bookkeeping (ours when managed, mirrored from EpisodeStatus when external), the
+        # rest in ArmEpisodeNode
         self.instruction = ""
         self.max_steps = 0
         self.control_steps = 0
         self.t_start = time.monotonic()
         self.tare = np.zeros(6)
         self.gripper = 0.0
-        self.holding = ""
-        self.resample_count = 0
-        self.reflection_count = 0
-        self._last_token = ""
         # commands
         self.pending: tuple[ActionSegment, np.ndarray, float] | None = None
         self.execution: _Execution | None = None
@@ -206,7 +196,6 @@ class TrajectoryBridge(ManagedNode):
         self._last_send = 0.0
         self._last_duration = 0.0
         self._stream: tuple[Any, float, int] | None = None  # cartesian: plan, t0, next target
-        self.last_command = time.monotonic()
         self.sent = 0
         self.holds_sent = 0
 
@@ -380,8 +369,7 @@ class TrajectoryBridge(ManagedNode):
         self.instruction = self.params["instruction"] or task_instruction(task, self.seed)
         self.max_steps = int(msg.max_steps) or int(TASKS[task].max_steps)
         self._begin(int(msg.episode_id))
-        self.resample_count = self.reflection_count = 0
-        self._last_token = ""
+        self.reset_counts()
         self.t_start = time.monotonic()
         self.tare = self._wrench_vector() if self.params["tare_wrench"] else np.zeros(6)
         self.gripper = 0.0
@@ -403,22 +391,12 @@ class TrajectoryBridge(ManagedNode):
 
     # segments -------------------------------------------------------------------------------------
     def _validate(self, msg: ActionSegment) -> tuple[np.ndarray | None, str]:
-        from physreflect_ros.robot.segments import check_segment
-
-        acts, why = check_segment(np.asarray(msg.actions), msg.horizon, msg.action_dim, msg.execute_steps)
-        if acts is None:
-            return None, why
         # external: the episode manager's START status precedes the first segment causally (it is
         # published before the observation the segment was planned on), so it is never guessed here
-        if not self.active:
-            return None, f"no episode is running (command for episode {msg.episode_id})"
-        if msg.episode_id != self.episode_id:
-            return None, f"unknown episode id {msg.episode_id} (running {self.episode_id})"
-        if msg.step_id != self.expected_step:
-            return None, f"step id {msg.step_id} is not the expected {self.expected_step}"
-        if self.execution is not None or self.pending is not None:
+        acts, why = self.check_command(msg, self.active)
+        if acts is not None and (self.execution is not None or self.pending is not None):
             return None, f"step {msg.step_id} arrived while step {self.expected_step} is still in flight"
-        return acts, ""
+        return acts, why
 
     def _on_action(self, msg: ActionSegment) -> None:
         acts, why = self._validate(msg)
@@ -450,14 +428,7 @@ class TrajectoryBridge(ManagedNode):
             self.rejects("action_segment", f"step {msg.step_id}: planning produced non-finite joint targets")
             return
         self.expected_step += 1
-        self.last_command = time.monotonic()
-        self.resample_count += max(0, int(msg.attempts) - 1)
-        if msg.guidance_token and msg.guidance_token != self._last_token:
-            self.reflection_count += 1
-        self._last_token = msg.guidance_token
-        if self.holding:
-            self.get_logger().info("segments resumed: leaving hold")
-            self.holding = ""
+        self.accept_command(msg, "segments")
         self._send(plan)
         self.gripper = float(plan.gripper[-1])
         if self.managed:
@@ -650,18 +621,11 @@ class TrajectoryBridge(ManagedNode):
         self.pub_obs.publish(m)
 
     def _publish_status(self, event: int, reason: str = "") -> None:
-        s = EpisodeStatus()
-        s.header.stamp = stamp_now(self)
-        s.episode_id, s.event, s.seed, s.task = self.episode_id or 0, event, self.seed, self.task
-        s.step_id = self.expected_step
+        s = self.new_status(event, reason)
         s.instruction = self.instruction
         s.stage_names = list(self._stages())
         s.stages_done = [False] * len(s.stage_names)
         s.stage_index, s.success = 0, False
-        s.done = not self.active
-        s.termination_reason = reason
-        s.driver_state = self.holding or ("running" if self.active else "idle")
-        s.resample_count, s.reflection_count = self.resample_count, self.reflection_count
         self.pub_status.publish(s)
 
 

@@ -283,19 +283,25 @@ class Physics:
         err = np.concatenate([p_clamped - p, rotvec_from_mat(r_target @ rot.T)])
         q = self.arm_q()
         dq = self._ik_step(err, q, self.q_home)
+        q_lim = self._joint_step(q, dq, reasons)
+        applied = a.copy()
+        applied[:3] = p_clamped - p
+        finger = FINGER_OPEN * (1.0 - a[6])
+        return q_lim, finger, ControlReport(bool(reasons), tuple(reasons), applied)
+
+    def _joint_step(self, q: np.ndarray, dq: np.ndarray, reasons: list[str]) -> np.ndarray:
+        """The joint targets q + dq, the step scaled into the joint velocity limits of one control
+        period and the targets into the joint ranges; appends joint_velocity / joint_limit to reasons."""
         vmax = JOINT_VEL_LIMIT / CONTROL_HZ
         ratio = float(np.max(np.abs(dq) / vmax))
         if ratio > 1.0:
-            dq /= ratio
+            dq = dq / ratio
             reasons.append("joint_velocity")
         q_cmd = q + dq
         q_lim = np.clip(q_cmd, self.joint_lo + 0.01, self.joint_hi - 0.01)
         if np.any(q_lim != q_cmd):
             reasons.append("joint_limit")
-        applied = a.copy()
-        applied[:3] = p_clamped - p
-        finger = FINGER_OPEN * (1.0 - a[6])
-        return q_lim, finger, ControlReport(bool(reasons), tuple(reasons), applied)
+        return q_lim
 
     def tcp_pose_at(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tool-centre-point position (m) and 3x3 orientation at arm posture q (rad), kinematics only."""
@@ -318,15 +324,7 @@ class Physics:
             reasons.append("gripper_range")
         q = self.arm_q()
         dq = np.asarray(q_target, dtype=np.float64) - q
-        vmax = JOINT_VEL_LIMIT / CONTROL_HZ
-        ratio = float(np.max(np.abs(dq) / vmax))
-        if ratio > 1.0:
-            dq /= ratio
-            reasons.append("joint_velocity")
-        q_cmd = q + dq
-        q_lim = np.clip(q_cmd, self.joint_lo + 0.01, self.joint_hi - 0.01)
-        if np.any(q_lim != q_cmd):
-            reasons.append("joint_limit")
+        q_lim = self._joint_step(q, dq, reasons)
         pos, rot = self.tcp_pose_at(q_lim)
         applied = np.empty(7)
         applied[:3] = pos - self.tcp_pos()

@@ -1,0 +1,81 @@
+"""What the two nodes in front of the arm share (arm_driver, trajectory_bridge).
+
+Both take physreflect/action_segment for an episode they run (or, the bridge with episode_manager
+external, follow) and report it in EpisodeStatus: they keep the same episode bookkeeping, check a
+segment against it the same way, count resamples and reflections from the commands themselves and
+fill the same EpisodeStatus fields.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+from physreflect_msgs.msg import ActionSegment, EpisodeStatus
+
+from physreflect_ros.nodes.common import ManagedNode, Param, RejectLog, stamp_now
+from physreflect_ros.robot.segments import check_segment
+
+
+class ArmEpisodeNode(ManagedNode):
+    """Shared part of arm_driver and trajectory_bridge: the episode, segment checks, counters, status."""
+
+    def __init__(self, node_name: str, params: Sequence[Param]) -> None:
+        super().__init__(node_name, params)
+        self.rejects = RejectLog(self)
+        self.episode_id: int | None = None
+        self.active = False
+        self.expected_step = 0
+        self.seed = 0
+        self.task = str(self.params["task"])
+        self.holding = ""
+        self.last_command = time.monotonic()
+        self.reset_counts()
+
+    def reset_counts(self) -> None:
+        """Zero the resample and reflection counters (a new episode)."""
+        self.resample_count = 0
+        self.reflection_count = 0
+        self._last_token = ""
+
+    def check_command(self, msg: ActionSegment, running: bool) -> tuple[np.ndarray | None, str]:
+        """(the segment's actions, "") or (None, why not) for an episode that is `running`."""
+        # the message itself first (so a malformed command is named for what is wrong with it),
+        # then whether it applies to the running episode and the step the node waits for
+        acts, why = check_segment(np.asarray(msg.actions), msg.horizon, msg.action_dim, msg.execute_steps)
+        if acts is None:
+            return None, why
+        if not running:
+            return None, f"no episode is running (command for episode {msg.episode_id})"
+        if msg.episode_id != self.episode_id:
+            return None, f"unknown episode id {msg.episode_id} (running {self.episode_id})"
+        if msg.step_id != self.expected_step:
+            return None, f"step id {msg.step_id} is not the expected {self.expected_step}"
+        return acts, ""
+
+    def accept_command(self, msg: ActionSegment, what: str) -> None:
+        """A segment goes to the arm: it feeds the watchdog, is counted and ends a hold (logged as `what`)."""
+        self.last_command = time.monotonic()
+        # counted from the commands themselves (subscribing to Transition for this cost the driver
+        # a third of its CPU): resamples behind each segment, and guidance tokens as they take effect
+        self.resample_count += max(0, int(msg.attempts) - 1)
+        if msg.guidance_token and msg.guidance_token != self._last_token:
+            self.reflection_count += 1
+        self._last_token = msg.guidance_token
+        if self.holding:
+            self.get_logger().info(f"{what} resumed: leaving hold")
+            self.holding = ""
+
+    def new_status(self, event: int, reason: str = "") -> EpisodeStatus:
+        """An EpisodeStatus with the episode, step, state and counters filled in (the caller adds the
+        stages, instruction and success it knows, and publishes it)."""
+        s = EpisodeStatus()
+        s.header.stamp = stamp_now(self)
+        s.episode_id, s.event, s.seed, s.task = self.episode_id or 0, event, self.seed, self.task
+        s.step_id = self.expected_step
+        s.done = not self.active
+        s.termination_reason = reason
+        s.driver_state = self.holding or ("running" if self.active else "idle")
+        s.resample_count, s.reflection_count = self.resample_count, self.reflection_count
+        return s
