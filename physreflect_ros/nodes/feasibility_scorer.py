@@ -33,6 +33,9 @@ PARAMS = (
 )
 
 
+EARLY_CANDIDATES = 8  # candidate sets of a not-yet-started episode kept until its START
+
+
 class FeasibilityScorerNode(DecisionNode):
     """Scores candidates and selects the segment to execute."""
 
@@ -54,14 +57,26 @@ class FeasibilityScorerNode(DecisionNode):
         self.rejects("candidate set", why)
 
     def start_episode(self, msg: EpisodeStatus) -> None:
-        """Forget the previous episode's selections."""
+        """Forget the previous episode's selections; score the candidates of this one that came early."""
         self.selector, self.key = None, None
         self.decided = set()
+        early = [m for m in getattr(self, "early", []) if m.episode_id == msg.episode_id]
+        self.early: list[CandidateSet] = []
+        for m in early:
+            self._on_candidates(m)
 
     def _on_candidates(self, msg: CandidateSet) -> None:
         t0 = time.perf_counter()
         if self.episode_id is None or msg.episode_id != self.episode_id:
-            self._reject(f"unknown episode id {msg.episode_id} (running {self.episode_id})")
+            # the sampler can answer a new episode's first state before the START status reaches us
+            # (different publishers, no ordering across topics): keep a few and score them at START,
+            # or the step is never decided and the driver's watchdog holds the arm for good
+            early = self.__dict__.setdefault("early", [])
+            held = len(early) < EARLY_CANDIDATES
+            if held:
+                early.append(msg)
+            self._reject(f"unknown episode id {msg.episode_id} (running {self.episode_id})"
+                         + ("; held until its START" if held else ""))
             return
         acts = np.asarray(msg.actions, dtype=np.float32)
         state = np.asarray(msg.state, dtype=np.float32)
