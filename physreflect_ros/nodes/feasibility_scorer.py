@@ -60,10 +60,13 @@ class FeasibilityScorerNode(DecisionNode):
         """Forget the previous episode's selections; score the candidates of this one that came early."""
         self.selector, self.key = None, None
         self.decided = set()
-        early = [m for m in getattr(self, "early", []) if m.episode_id == msg.episode_id]
+        held = getattr(self, "early", [])
         self.early: list[CandidateSet] = []
-        for m in early:
-            self._on_candidates(m)
+        for m in held:
+            if m.episode_id == msg.episode_id:
+                self._on_candidates(m)
+            else:
+                self._reject(f"unknown episode id {m.episode_id} (held, never started)")
 
     def _on_candidates(self, msg: CandidateSet) -> None:
         t0 = time.perf_counter()
@@ -72,11 +75,11 @@ class FeasibilityScorerNode(DecisionNode):
             # (different publishers, no ordering across topics): keep a few and score them at START,
             # or the step is never decided and the driver's watchdog holds the arm for good
             early = self.__dict__.setdefault("early", [])
-            held = len(early) < EARLY_CANDIDATES
-            if held:
+            if len(early) < EARLY_CANDIDATES:
                 early.append(msg)
-            self._reject(f"unknown episode id {msg.episode_id} (running {self.episode_id})"
-                         + ("; held until its START" if held else ""))
+                self.get_logger().info(f"candidates of episode {msg.episode_id} held until its START")
+                return
+            self._reject(f"unknown episode id {msg.episode_id} (running {self.episode_id})")
             return
         acts = np.asarray(msg.actions, dtype=np.float32)
         state = np.asarray(msg.state, dtype=np.float32)

@@ -161,6 +161,9 @@ def _duration(seconds: float) -> Duration:
     return Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
+EARLY_SEGMENTS = 8  # segments of a not-yet-started episode kept until its START (external manager)
+
+
 class TrajectoryBridge(ArmEpisodeNode):
     """ActionSegment -> JointTrajectory (or PoseStamped targets), joint_states + wrench -> ArmObservation."""
 
@@ -342,6 +345,13 @@ class TrajectoryBridge(ArmEpisodeNode):
         self._stream = None
         self.gripper = 0.0
         self.last_command = time.monotonic()
+        held = self.__dict__.get("early", [])
+        self.early: list[ActionSegment] = []
+        for m in held:
+            if m.episode_id == episode_id:
+                self._on_action(m)
+            else:
+                self.rejects("action_segment", f"unknown episode id {m.episode_id} (held, never started)")
 
     def _on_command(self, msg: EpisodeCommand) -> None:
         """bridge-managed: start or stop an episode."""
@@ -391,8 +401,8 @@ class TrajectoryBridge(ArmEpisodeNode):
 
     # segments -------------------------------------------------------------------------------------
     def _validate(self, msg: ActionSegment) -> tuple[np.ndarray | None, str]:
-        # external: the episode manager's START status precedes the first segment causally (it is
-        # published before the observation the segment was planned on), so it is never guessed here
+        # external: a segment of an episode whose START has not arrived is held by _on_action, never
+        # guessed into an episode here
         acts, why = self.check_command(msg, self.active)
         if acts is not None and (self.execution is not None or self.pending is not None):
             return None, f"step {msg.step_id} arrived while step {self.expected_step} is still in flight"
@@ -401,6 +411,14 @@ class TrajectoryBridge(ArmEpisodeNode):
     def _on_action(self, msg: ActionSegment) -> None:
         acts, why = self._validate(msg)
         if acts is None:
+            early = self.__dict__.setdefault("early", [])
+            if (not self.managed and msg.episode_id != (self.episode_id if self.active else None)
+                    and len(early) < EARLY_SEGMENTS and why.startswith(("no episode", "unknown episode"))):
+                # across topics nothing orders delivery: the segment of a new episode can arrive
+                # before the episode manager's START status; keep it and apply it at START
+                early.append(msg)
+                self.get_logger().info(f"segment of episode {msg.episode_id} held until its START ({why})")
+                return
             self.rejects("action_segment", why)
             return
         if msg.hold:

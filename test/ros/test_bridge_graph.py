@@ -311,9 +311,13 @@ def test_simulated_arm_trajectory_interface_pairs_segments_and_trajectories(tmp_
     pub_traj = client.create_publisher(JointTrajectory, TRAJECTORY_TOPIC, COMMAND_QOS)
     alive = launcher.poll
     try:
+        # matched on our writers' side too: graph discovery can see a reader before our reliable writer
+        # has matched it, and a segment published then is lost (the driver's watchdog holds; seen on CI)
         client.spin_until(lambda: client.count_publishers(TRAJECTORY_TOPIC) >= 2
                           and client.count_subscribers(Topics.ACTION) >= 2
-                          and client.count_publishers(Topics.EPISODE_STATUS) >= 1, 60, "driver and bridge", alive)
+                          and client.count_publishers(Topics.EPISODE_STATUS) >= 1
+                          and pub_seg.get_subscription_count() >= 2 and pub_traj.get_subscription_count() >= 1,
+                          60, "driver and bridge", alive)
         client.pub.publish(EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=1, seed=3, max_steps=20))
         client.spin_until(lambda: any(o.decision_step == 0 for o in obs), 20, "observation 0", alive)
         start = np.asarray(obs[-1].tcp_pos)
