@@ -169,6 +169,31 @@ def stamp_now(node: Node) -> Any:
 COMMAND_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
+class EarlyMessages:
+    """Messages of an episode whose START status has not arrived yet, kept (bounded) until it does.
+
+    Nothing orders delivery across topics: a node can get the first command or candidate set of a
+    new episode before the episode manager's START reaches it. Dropping it leaves the step
+    undecided and the arm holding for good; keeping a few and handing them back at START does not.
+    """
+
+    def __init__(self, limit: int = 8) -> None:
+        self.limit = limit
+        self._held: list[Any] = []
+
+    def hold(self, msg: Any) -> bool:
+        """Keep msg if there is room; False when full (the caller rejects it as usual)."""
+        if len(self._held) >= self.limit:
+            return False
+        self._held.append(msg)
+        return True
+
+    def release(self, episode_id: int) -> tuple[list[Any], list[Any]]:
+        """(held messages of episode_id, held messages of other episodes) and forget them all."""
+        held, self._held = self._held, []
+        return [m for m in held if m.episode_id == episode_id], [m for m in held if m.episode_id != episode_id]
+
+
 class RejectLog:
     """Counts rejected inputs per kind and logs them, throttled so a flood cannot stall the node.
 

@@ -18,6 +18,7 @@ from physreflect_msgs.msg import ActionSegment, CandidateSet, EnergyReport, Epis
 from physreflect_ros.msgconv import as_array
 from physreflect_ros.nodes.common import (
     RELIABLE_QOS,
+    EarlyMessages,
     Param,
     Topics,
     advertise,
@@ -33,9 +34,6 @@ PARAMS = (
 )
 
 
-EARLY_CANDIDATES = 8  # candidate sets of a not-yet-started episode kept until its START
-
-
 class FeasibilityScorerNode(DecisionNode):
     """Scores candidates and selects the segment to execute."""
 
@@ -44,6 +42,7 @@ class FeasibilityScorerNode(DecisionNode):
 
     def setup(self) -> None:
         """Load the models (DecisionNode.setup), then create publishers and subscriptions."""
+        self.early = EarlyMessages()  # before super().setup(): its status subscription calls start_episode
         super().setup()
         self.selector = None
         self.key: tuple[int, int] | None = None  # (episode, step) of the open selection
@@ -60,23 +59,16 @@ class FeasibilityScorerNode(DecisionNode):
         """Forget the previous episode's selections; score the candidates of this one that came early."""
         self.selector, self.key = None, None
         self.decided = set()
-        held = getattr(self, "early", [])
-        self.early: list[CandidateSet] = []
-        for m in held:
-            if m.episode_id == msg.episode_id:
-                self._on_candidates(m)
-            else:
-                self._reject(f"unknown episode id {m.episode_id} (held, never started)")
+        mine, others = self.early.release(int(msg.episode_id))
+        for m in others:
+            self._reject(f"unknown episode id {m.episode_id} (held, never started)")
+        for m in mine:
+            self._on_candidates(m)
 
     def _on_candidates(self, msg: CandidateSet) -> None:
         t0 = time.perf_counter()
         if self.episode_id is None or msg.episode_id != self.episode_id:
-            # the sampler can answer a new episode's first state before the START status reaches us
-            # (different publishers, no ordering across topics): keep a few and score them at START,
-            # or the step is never decided and the driver's watchdog holds the arm for good
-            early = self.__dict__.setdefault("early", [])
-            if len(early) < EARLY_CANDIDATES:
-                early.append(msg)
+            if self.early.hold(msg):  # the sampler answered a new episode's state before its START reached us
                 self.get_logger().info(f"candidates of episode {msg.episode_id} held until its START")
                 return
             self._reject(f"unknown episode id {msg.episode_id} (running {self.episode_id})")

@@ -54,6 +54,7 @@ from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
     SENSOR_QOS,
+    EarlyMessages,
     Param,
     ParameterError,
     Topics,
@@ -161,8 +162,6 @@ def _duration(seconds: float) -> Duration:
     return Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
-EARLY_SEGMENTS = 8  # segments of a not-yet-started episode kept until its START (external manager)
-
 
 class TrajectoryBridge(ArmEpisodeNode):
     """ActionSegment -> JointTrajectory (or PoseStamped targets), joint_states + wrench -> ArmObservation."""
@@ -170,6 +169,7 @@ class TrajectoryBridge(ArmEpisodeNode):
     def __init__(self, node_name: str = "trajectory_bridge") -> None:
         super().__init__(node_name, PARAMS)
         self.managed = self.params["episode_manager"] == "bridge"
+        self.early = EarlyMessages()  # segments of an episode whose START (external manager) is late
         self.cartesian = self.params["command_mode"] == "cartesian"
         self.joint_names = tuple(self.params["joint_names"])
         self.finger_names = tuple(n for n in self.params["finger_joints"] if n)
@@ -345,13 +345,11 @@ class TrajectoryBridge(ArmEpisodeNode):
         self._stream = None
         self.gripper = 0.0
         self.last_command = time.monotonic()
-        held = self.__dict__.get("early", [])
-        self.early: list[ActionSegment] = []
-        for m in held:
-            if m.episode_id == episode_id:
-                self._on_action(m)
-            else:
-                self.rejects("action_segment", f"unknown episode id {m.episode_id} (held, never started)")
+        mine, others = self.early.release(episode_id)
+        for m in others:
+            self.rejects("action_segment", f"unknown episode id {m.episode_id} (held, never started)")
+        for m in mine:
+            self._on_action(m)
 
     def _on_command(self, msg: EpisodeCommand) -> None:
         """bridge-managed: start or stop an episode."""
@@ -411,12 +409,9 @@ class TrajectoryBridge(ArmEpisodeNode):
     def _on_action(self, msg: ActionSegment) -> None:
         acts, why = self._validate(msg)
         if acts is None:
-            early = self.__dict__.setdefault("early", [])
+            # a new episode's segment can arrive before the episode manager's START status
             if (not self.managed and msg.episode_id != (self.episode_id if self.active else None)
-                    and len(early) < EARLY_SEGMENTS and why.startswith(("no episode", "unknown episode"))):
-                # across topics nothing orders delivery: the segment of a new episode can arrive
-                # before the episode manager's START status; keep it and apply it at START
-                early.append(msg)
+                    and why.startswith(("no episode", "unknown episode")) and self.early.hold(msg)):
                 self.get_logger().info(f"segment of episode {msg.episode_id} held until its START ({why})")
                 return
             self.rejects("action_segment", why)
