@@ -39,7 +39,8 @@ from pathlib import Path
 from typing import Any
 
 TASK_IDS = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")
-KIND_CODE = {"hq": 0, "mix": 1, "eval": 2, "dart": 3, "dagger": 4}
+# one code per data kind, so no two kinds share a scene; "failures" is collect-failures' (cli.collect_failures)
+KIND_CODE = {"hq": 0, "mix": 1, "eval": 2, "dart": 3, "failures": 4, "dagger": 5}
 MIX_ROTATION = ("expert", "noisy_expert", "noisy_expert")
 MIX_ROTATION_POLICY = ("expert", "noisy_expert", "policy")
 EPISODE_ID_STRIDE = 100_000

@@ -23,23 +23,18 @@ import argparse
 import json
 import sys
 import time
-import zlib
 from pathlib import Path
 from typing import Any
 
-from physreflect_ros.cli.collect import EPISODE_ID_STRIDE, TASK_IDS, task_list
+from physreflect_ros.cli.collect import EPISODE_ID_STRIDE, TASK_IDS, episode_seed, task_list
 
-KIND_CODE_FAILURES = 4  # after collect's hq/mix/eval/dart codes
 VARIANT = "no_reflection"
 CUSTOM_KEY = "physreflect.collect"
 
 
 def failure_episode_seed(base: int, task: str, episode: int) -> int:
-    """Sim seed of episode `episode` of `task` in a failure collection (module docstring)."""
-    import numpy as np
-
-    ss = np.random.SeedSequence([int(base) & 0xFFFFFFFF, zlib.crc32(task.encode()), int(episode), KIND_CODE_FAILURES])
-    return int(ss.generate_state(1)[0] & 0x7FFFFFFF)
+    """Sim seed of episode `episode` of `task` in a failure collection: collect's seed of kind "failures"."""
+    return episode_seed(base, task, episode, "failures")
 
 
 def register(subparsers: Any) -> None:
