@@ -70,3 +70,37 @@ def test_rollout_cli_reports_per_task_success(trained: Path, capsys: pytest.Capt
                  "--episodes", "1", "--json", "--no-progress"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["tasks"]["shelf_insert"]["episodes"] == 1 and 0.0 <= out["success_rate"] <= 1.0
+
+
+def test_calibrate_raises_tau_delta_for_noisy_runs_and_keeps_weights(
+    trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from physreflect_ros.bag.dataset import load_dataset
+    from physreflect_ros.core.calibration import flagged_fraction, one_step_discrepancies
+
+    noisy = tmp_path / "noisy"
+    assert main(["collect", "--task", "shelf_insert", "--kind", "hq", "--episodes", "2", "--seed", "5",
+                 "--disturbances", "strong_noise", "--out", str(noisy), "--no-progress"]) == 0
+    out = tmp_path / "cal"
+    capsys.readouterr()
+    assert main(["train", "calibrate", "--model", str(trained / "full"), "--data", str(noisy), "--out", str(out),
+                 "--all-episodes"]) == 0
+    assert "steps flagged" in capsys.readouterr().out
+    old = load_checkpoint(trained / "full" / "checkpoint.pt")
+    new = load_checkpoint(out / "checkpoint.pt")
+    assert old.tau_delta is not None and new.tau_delta is not None
+    assert new.tau_delta.scale == old.tau_delta.scale and new.tau_e == old.tau_e
+    assert all(torch.equal(new.forward_state[k], v) for k, v in old.forward_state.items())
+    # independently: the recalibrated tolerance flags few steps of its own data and the noise-free one
+    # many (the sensor noise alone trips it). Not <= 5%: on two episodes the stage block's discrepancy is
+    # 0 except at the few stage changes, so its quantile is 0 and those steps stay flagged
+    data, _ = load_dataset([noisy], STATE_SPEC)
+    disc = one_step_discrepancies(new.build_forward(), data.states, data.actions, data.next_states)
+    after = flagged_fraction(new.tau_delta, STATE_SPEC, disc)
+    assert after <= 0.15
+    assert flagged_fraction(old.tau_delta, STATE_SPEC, disc) > 0.5
+    meta = json.loads((out / "metrics.json").read_text())["tau_delta_calibration"]
+    assert meta["transitions"] == len(data) and meta["flagged_after"] == pytest.approx(after)
+    assert (out / "eval_set.npz").is_file()  # the rest of the model dir travels with it
+    assert main(["train", "calibrate", "--model", str(tmp_path / "missing"), "--data", str(noisy),
+                 "--out", str(tmp_path / "x")]) == 1

@@ -86,6 +86,24 @@ def register(subparsers: Any) -> None:
     ro.add_argument("--no-progress", action="store_true", help="disable the progress bar")
     ro.set_defaults(func=_rollout)
 
+    cal = sub.add_parser(
+        "calibrate",
+        help="recalibrate tau_delta from successful transitions recorded under deployment conditions",
+        description=(
+            "tau_delta from training is calibrated on noise-free simulated steps. This recomputes it (same "
+            "quantile and per-dim scale unless --quantile) from the successful episodes of recorded bags, "
+            "e.g. expert or teleop runs with the deployment's sensor noise, and writes a copy of the model "
+            "dir with the new tolerance. tau_E and the weights are unchanged."
+        ),
+    )
+    cal.add_argument("--model", required=True, type=Path, help="model dir (checkpoint.pt) to start from")
+    cal.add_argument("--data", required=True, nargs="+", type=Path, help="bags recorded under deployment conditions")
+    cal.add_argument("--out", required=True, type=Path, help="output model dir (may equal --model)")
+    cal.add_argument("--quantile", type=float, default=None, help="nominal quantile (default: the checkpoint's)")
+    cal.add_argument("--all-episodes", action="store_true",
+                     help="use every episode, not only those that ended in success")
+    cal.set_defaults(func=_calibrate)
+
     toy = sub.add_parser(
         "toy-data",
         help="write toy point-mass D_mix / D_hq datasets for smoke tests",
@@ -269,6 +287,57 @@ def _rollout(args: argparse.Namespace) -> int:
               f"mean steps {v['mean_steps']:.0f}  mean stages done {v['mean_stages_done']:.2f}")
     print(f"{'all':14s} {100 * out['success_rate']:.0f}%  (variant {args.variant}, T={cfg.temperature}, K={cfg.k}, "
           f"execute_steps={cfg.execute_steps})")
+    return 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    import shutil
+
+    from physreflect_ros.bag.dataset import LoadReport, load_dataset
+    from physreflect_ros.core.calibration import flagged_fraction, one_step_discrepancies, recalibrate_tau_delta
+    from physreflect_ros.core.checkpoint import load_checkpoint, save_checkpoint
+    from physreflect_ros.core.errors import CoreError
+    from physreflect_ros.core.state_spec import StateSpecError
+
+    src = args.model if args.model.is_dir() else args.model.parent
+    try:
+        bundle = load_checkpoint(src / "checkpoint.pt")
+        if bundle.tau_delta is None:
+            print(f"error: {src / 'checkpoint.pt'} holds no tau_delta to recalibrate", file=sys.stderr)
+            return 1
+        rep = LoadReport()
+        data, _ = load_dataset(args.data, bundle.state_spec, successful_only=not args.all_episodes, report=rep)
+        for line in rep.lines():
+            print(f"data {line}")
+        fwd = bundle.build_forward()
+        old = bundle.tau_delta
+        new = recalibrate_tau_delta(fwd, old, bundle.state_spec, data.states, data.actions, data.next_states,
+                                    args.quantile)
+        disc = one_step_discrepancies(fwd, data.states, data.actions, data.next_states)
+    except (CoreError, StateSpecError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    before, after = flagged_fraction(old, bundle.state_spec, disc), flagged_fraction(new, bundle.state_spec, disc)
+    bundle.tau_delta = new
+    bundle.metrics = dict(bundle.metrics)
+    bundle.metrics["tau_delta_calibration"] = {
+        "data": [str(p) for p in args.data], "transitions": len(data),
+        "episodes": int(len(np.unique(data.episode_ids))), "successful_only": not args.all_episodes,
+        "previous": old.to_dict(), "flagged_before": before, "flagged_after": after,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.out.resolve() != src.resolve():
+        for f in src.iterdir():
+            if f.is_file() and f.name not in ("checkpoint.pt", "train_state.pt"):
+                shutil.copy2(f, args.out / f.name)
+    save_checkpoint(args.out / "checkpoint.pt", bundle)
+    mpath = args.out / "metrics.json"
+    metrics = json.loads(mpath.read_text()) if mpath.is_file() else {}
+    metrics["tau_delta_calibration"] = bundle.metrics["tau_delta_calibration"]
+    mpath.write_text(json.dumps(metrics, indent=2, default=float))
+    print(f"{len(data)} transitions of {bundle.metrics['tau_delta_calibration']['episodes']} episodes: "
+          f"tau_delta global {old.global_:.4g} -> {new.global_:.4g}; steps flagged {100 * before:.1f}% -> "
+          f"{100 * after:.1f}% (nominal {100 * (1 - new.quantile):.0f}%)  -> {args.out / 'checkpoint.pt'}")
     return 0
 
 

@@ -151,3 +151,46 @@ def auroc(positive_scores: np.ndarray, negative_scores: np.ndarray) -> float:
     ranks = (ends - counts + (counts + 1) / 2.0)[inv]
     r_pos = ranks[: pos.size].sum()
     return float((r_pos - pos.size * (pos.size + 1) / 2.0) / (pos.size * neg.size))
+
+
+def recalibrate_tau_delta(
+    forward_model: torch.nn.Module,
+    previous: TauDelta,
+    spec: StateSpec,
+    states: np.ndarray,
+    actions: np.ndarray,
+    next_states: np.ndarray,
+    quantile: float | None = None,
+) -> TauDelta:
+    """tau_delta again, from successful transitions recorded under the deployment's own conditions.
+
+    Training calibrates on noise-free simulated steps; a deployment with sensor noise and actuator
+    jitter then flags nearly every step. Recorded successful steps of that deployment (teleop or
+    expert runs on the robot, or simulated runs with its noise model) give the tolerance it needs.
+    The per-dim scale of the previous calibration is kept, so norms stay comparable.
+    """
+    if len(states) == 0:
+        msg = "recalibrating tau_delta needs at least one transition"
+        raise ShapeError(msg)
+    disc = one_step_discrepancies(forward_model, states, actions, next_states)
+    if not np.all(np.isfinite(disc)):
+        msg = "recalibration data gives non-finite discrepancies (NaN or inf in the recorded states)"
+        raise ConfigError(msg)
+    scale = None if previous.scale is None else np.asarray(previous.scale, dtype=np.float64)
+    return calibrate_tau_delta(disc, spec, previous.quantile if quantile is None else quantile, scale)
+
+
+def flagged_fraction(tau: TauDelta, spec: StateSpec, discrepancies: np.ndarray) -> float:
+    """Fraction of discrepancy rows (N,D) that tau flags (global norm or any calibrated block)."""
+    d = np.asarray(discrepancies, dtype=np.float64)
+    if d.ndim != 2 or d.shape[1] != spec.dim:
+        msg = f"discrepancies must be (N, {spec.dim}), got {d.shape}"
+        raise ShapeError(msg)
+    if len(d) == 0:
+        return float("nan")
+    if tau.scale is not None:
+        d = d / np.asarray(tau.scale, dtype=np.float64)
+    hit = np.linalg.norm(d, axis=1) > tau.global_
+    for k, v in tau.per_block.items():
+        hit |= np.linalg.norm(d[:, spec.block(k)], axis=1) > v
+    return float(hit.mean())

@@ -76,11 +76,17 @@ LEVELS: dict[str, DisturbanceConfig] = {
         sensor_noise=0.003,
     ),
 }
+# The measurement and actuation noise of a level without its failure causes (pushes, slips, friction,
+# mass): successful runs under it calibrate tau_delta for that level (`train calibrate`), so sensor
+# noise alone does not read as a failure.
+NOISE_KEYS = ("actuator_noise", "actuator_bias", "sensor_noise")
+for _name in ("mild", "strong"):
+    LEVELS[f"{_name}_noise"] = DisturbanceConfig(**{k: getattr(LEVELS[_name], k) for k in NOISE_KEYS})
 DEFAULT_STRONG = "strong"
 
 
 def resolve(disturbances: DisturbanceConfig | str | None) -> DisturbanceConfig:
-    """Accept a config, a level name ('none', 'mild', 'strong') or None (off)."""
+    """Accept a config, a level name ('none', 'mild', 'strong', 'mild_noise', 'strong_noise') or None (off)."""
     if disturbances is None:
         return LEVELS["none"]
     if isinstance(disturbances, DisturbanceConfig):

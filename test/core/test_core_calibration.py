@@ -63,3 +63,41 @@ def test_tau_delta_flags_at_most_the_nominal_fraction_of_held_out_steps() -> Non
     td = calibrate_tau_delta(calib, spec, quantile=0.95)
     rate = np.mean([td.exceeded(row, spec)[0] for row in fresh[:4000]])
     assert rate <= 0.06, f"{rate:.3f} of in-distribution steps flagged (nominal 0.05)"
+
+
+def test_flagged_fraction_matches_exceeded_row_by_row() -> None:
+    from physreflect_ros.core.calibration import flagged_fraction
+
+    spec = StateSpec(("a", "b", "c"), {"pos": (0, 2), "flag": (2, 3)})
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(200, 3))
+    td = calibrate_tau_delta(d, spec, quantile=0.9, scale=np.array([1.0, 2.0, 0.5]))
+    by_row = np.mean([td.exceeded(row, spec)[0] for row in d])
+    assert flagged_fraction(td, spec, d) == pytest.approx(by_row)
+    assert flagged_fraction(td, spec, d) <= 0.1 + 1e-9  # Bonferroni: at most the nominal share
+    with pytest.raises(ShapeError):
+        flagged_fraction(td, spec, d[:, :2])
+
+
+def test_recalibrate_keeps_scale_and_rejects_empty_or_nan() -> None:
+    import torch
+
+    from physreflect_ros.core.calibration import recalibrate_tau_delta
+
+    spec = StateSpec(("a", "b"), {"pos": (0, 2)})
+
+    class Still(torch.nn.Module):
+        def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+            return s
+
+    prev = TauDelta(1.0, {"pos": 1.0}, [2.0, 2.0], 0.95)
+    s = np.zeros((100, 2), dtype=np.float32)
+    nxt = np.tile(np.array([[6.0, 8.0]], dtype=np.float32), (100, 1))  # delta norm 10, scaled 5
+    td = recalibrate_tau_delta(Still(), prev, spec, s, np.zeros((100, 1), np.float32), nxt)
+    assert td.scale == [2.0, 2.0] and td.global_ == pytest.approx(5.0) and td.quantile == 0.95
+    with pytest.raises(ShapeError):
+        recalibrate_tau_delta(Still(), prev, spec, s[:0], np.zeros((0, 1), np.float32), nxt[:0])
+    bad = nxt.copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(ConfigError):
+        recalibrate_tau_delta(Still(), prev, spec, s, np.zeros((100, 1), np.float32), bad)
