@@ -157,10 +157,7 @@ class ShelfInsert(Task):
         yield from goto(env, lambda: aligned_tcp(hover + 0.06), 1.0, tol=0.01, noise=noise)
         yield from goto(env, lambda: aligned_tcp(hover), 1.0, tol=0.002, speed=0.02, max_steps=20, noise=noise)
         for _ in range(14):
-            # open as soon as the insert stage counts as done: the stage signal the policy sees then
-            # always means "release", so no release-stage step of the data pushes down with the gripper
-            # closed (the block drops the last millimetres onto the board under gravity)
-            if env.completed > 3:
+            if self._bottom() < self.board_z + 0.003:
                 break
             yield move_action(env, aligned_tcp(self.board_z - 0.004), 1.0, speed=0.012, noise=noise)
         yield from hold(env, 0.0, 4, noise=noise)
