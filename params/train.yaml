@@ -19,6 +19,10 @@ phase1:
   lambda_dyn: 1.0
   lambda_inv: 1.0
   lambda_cyc: 1.0             # 0 = -CT
+  # L_cyc also along F's own 8-step rollout of recorded segments (the predicted states E_feas scores),
+  # not only on recorded one-step transitions: the one-step cycle is nearly implied by L_dyn + L_inv,
+  # and with it alone -CT's energy was as well calibrated as full's (AUROC 0.9974 vs 0.9971)
+  cycle_horizon: 8
   lambda_feas: 0.01
   hidden: [128, 128]          # F and G: 2x128 keeps K=64,H=8 scoring under 2 ms on one core
   policy_hidden: [256, 256]

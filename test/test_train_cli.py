@@ -104,3 +104,29 @@ def test_calibrate_raises_tau_delta_for_noisy_runs_and_keeps_weights(
     assert (out / "eval_set.npz").is_file()  # the rest of the model dir travels with it
     assert main(["train", "calibrate", "--model", str(tmp_path / "missing"), "--data", str(noisy),
                  "--out", str(tmp_path / "x")]) == 1
+
+
+def test_candidate_set_labels_replay_and_eval_compare(
+    trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import numpy as np
+
+    from physreflect_ros.sim.infeasible import CandidateSet
+
+    hq = trained.parent / "hq"
+    out = tmp_path / "cands.npz"
+    assert main(["train", "candidate-set", "--model", str(trained / "full"), "--hq", str(hq), "--out", str(out),
+                 "--k", "3", "--stride", "6", "--no-progress"]) == 0
+    cs = CandidateSet.load(out)
+    n = cs.meta["states"] * 3
+    assert cs.states.shape == (n, STATE_SPEC.dim) and cs.segments.shape == (n, 8, 7) and cs.infeasible.shape == (n,)
+    assert cs.meta["infeasible"] == int(cs.infeasible.sum()) and set(cs.tasks.tolist()) == {"shelf_insert"}
+    assert np.all((cs.reasons != "") == cs.infeasible)
+    capsys.readouterr()
+    assert main(["train", "eval", "--model", str(trained / "full"), "--compare", str(trained / "ct"),
+                 "--bootstrap", "50", "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert ev["compare_evalset_auroc_a"] == pytest.approx(ev["auroc"])
+    lo, d, hi = (ev[f"compare_evalset_auroc_diff{x}"] for x in ("_lo", "", "_hi"))
+    assert lo <= d <= hi
+    assert main(["train", "eval", "--model", str(trained / "full"), "--compare", str(tmp_path / "none")]) == 1

@@ -61,8 +61,34 @@ def register(subparsers: Any) -> None:
     )
     ev.add_argument("--model", required=True, type=Path, help="model dir (checkpoint.pt, eval_set.npz) or a .pt")
     ev.add_argument("--eval-set", type=Path, default=None, help="eval set .npz (default MODEL/eval_set.npz)")
+    ev.add_argument("--candidates", type=Path, default=None,
+                    help="also score a policy candidate set (`train candidate-set`): AUROC and tau_E's accept rates")
+    ev.add_argument("--compare", type=Path, default=None,
+                    help="second model dir (e.g. models/ct): paired bootstrap CIs of the differences in AUROC, "
+                         "false-accept and feasible-accept rate on the same segments")
+    ev.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples for --compare (default 2000)")
     ev.add_argument("--json", action="store_true", help="print one flat JSON object")
     ev.set_defaults(func=_eval)
+
+    cs = sub.add_parser(
+        "candidate-set",
+        help="sample policy candidates at held-out expert states and label them by simulating each",
+        description=(
+            "The segments feasibility selection actually ranks: K candidates of MODEL's built-in policy at "
+            "every STRIDE-th held-out D_hq segment start (the training split), each executed from the saved "
+            "simulator state and labelled infeasible by the eval set's outcome thresholds. Read by "
+            "`train eval --candidates`."
+        ),
+    )
+    cs.add_argument("--model", required=True, type=Path, help="model dir whose policy samples (and whose split)")
+    cs.add_argument("--hq", required=True, nargs="+", type=Path, help="the D_hq bags the model was trained on")
+    cs.add_argument("--out", required=True, type=Path, help="output .npz")
+    cs.add_argument("--k", type=int, default=8, help="candidates per state (default 8)")
+    cs.add_argument("--stride", type=int, default=8, help="every STRIDE-th held-out segment start (default 8)")
+    cs.add_argument("--temperature", type=float, default=1.0, help="sampling temperature (default 1.0)")
+    cs.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    cs.add_argument("--no-progress", action="store_true", help="disable progress output")
+    cs.set_defaults(func=_candidate_set)
 
     ro = sub.add_parser(
         "rollout",
@@ -215,7 +241,8 @@ def _eval(args: argparse.Namespace) -> int:
         torch.set_num_threads(1)
         es = evalset.EvalSet.load(es_path)
         ev = evalset.evaluate_checkpoint(ckpt, es)
-    except (CoreError, OSError, KeyError) as exc:
+        comparisons = _eval_extras(args, ckpt, es, ev)
+    except (CoreError, OSError, KeyError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     if args.json:
@@ -231,6 +258,77 @@ def _eval(args: argparse.Namespace) -> int:
           f"{ev['balanced_accuracy_at_tau_e']:.3f}")
     per = {k[len("auroc_reason_"):]: v for k, v in ev.items() if k.startswith("auroc_reason_")}
     print("  AUROC by outcome reason: " + ", ".join(f"{k} {v:.3f}" for k, v in per.items()))
+    if "candidates_auroc" in ev:
+        print(f"  policy candidates ({ev['candidates_n_feasible']:.0f} feasible, {ev['candidates_n_infeasible']:.0f} "
+              f"infeasible): AUROC {ev['candidates_auroc']:.4f}; at tau_E accepts "
+              f"{100 * ev['candidates_feasible_accept']:.1f}% of feasible, "
+              f"{100 * ev['candidates_false_accept']:.1f}% of infeasible")
+    for label, cmp in comparisons:
+        print(f"  {ckpt.parent.name} - {args.compare.name} on {label} ({cmp['n_feasible']:.0f} feasible, "
+              f"{cmp['n_infeasible']:.0f} infeasible; paired bootstrap 95% CI):")
+        for name in ("auroc", "false_accept", "feasible_accept"):
+            print(f"    {name:15s} {cmp[name + '_a']:.4f} vs {cmp[name + '_b']:.4f}: {cmp[name + '_diff']:+.4f} "
+                  f"[{cmp[name + '_diff_lo']:+.4f}, {cmp[name + '_diff_hi']:+.4f}]")
+    return 0
+
+
+def _eval_extras(args: argparse.Namespace, ckpt: Path, es: Any, ev: dict[str, Any]) -> list[tuple[str, Any]]:
+    """--candidates and --compare: adds flat keys to ev, returns the comparisons to print."""
+    from physreflect_ros.core import evaluation as evalset
+    from physreflect_ros.core.checkpoint import load_checkpoint
+    from physreflect_ros.sim.infeasible import CandidateSet
+
+    a = load_checkpoint(ckpt)
+    sets: list[tuple[str, str, tuple[Any, Any], tuple[Any, Any]]] = [
+        ("evalset", "the eval set (expert vs infeasible segments)", (es.pos_states, es.pos_segments),
+         (es.neg_states, es.neg_segments)),
+    ]
+    if args.candidates is not None:
+        cs = CandidateSet.load(args.candidates)
+        y = cs.infeasible
+        if y.all() or not y.any():
+            msg = f"{args.candidates}: the candidate set needs both feasible and infeasible candidates"
+            raise ValueError(msg)
+        ok, bad = (cs.states[~y], cs.segments[~y]), (cs.states[y], cs.segments[y])
+        sets.append(("candidates", "policy candidates", ok, bad))
+        scorer = a.build_scorer()
+        e_ok, e_bad = evalset.segment_energies(scorer, *ok), evalset.segment_energies(scorer, *bad)
+        ev.update({"candidates_auroc": evalset.auroc(e_bad, e_ok),
+                   "candidates_false_accept": float(np.mean(e_bad <= a.tau_e)),
+                   "candidates_feasible_accept": float(np.mean(e_ok <= a.tau_e)),
+                   "candidates_n_feasible": float(len(e_ok)), "candidates_n_infeasible": float(len(e_bad))})
+    out: list[tuple[str, Any]] = []
+    if args.compare is not None:
+        other = args.compare if args.compare.is_file() else args.compare / "checkpoint.pt"
+        b = load_checkpoint(other, a.state_spec)
+        for key, label, ok, bad in sets:
+            cmp = evalset.compare_calibration(a, b, ok, bad, n_boot=args.bootstrap)
+            ev.update({f"compare_{key}_{k}": v for k, v in cmp.items()})
+            out.append((label, cmp))
+    return out
+
+
+def _candidate_set(args: argparse.Namespace) -> int:
+    import torch
+
+    from physreflect_ros.core.checkpoint import load_checkpoint
+    from physreflect_ros.core.errors import CoreError
+    from physreflect_ros.core.training import Phase1Config
+    from physreflect_ros.sim.infeasible import build_candidate_set
+
+    torch.set_num_threads(1)
+    try:
+        b = load_checkpoint(args.model if args.model.is_file() else args.model / "checkpoint.pt")
+        cfg = Phase1Config.from_dict(b.config)
+        cs = build_candidate_set(args.hq, b.state_spec, cfg, b.build_policy(), k=args.k, stride=args.stride,
+                                 temperature=args.temperature, seed=args.seed, progress=not args.no_progress)
+    except (CoreError, OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    cs.save(args.out)
+    print(f"{cs.meta['candidates']} candidates at {cs.meta['states']} held-out states, "
+          f"{cs.meta['infeasible']} infeasible -> {args.out}")
     return 0
 
 
@@ -311,8 +409,8 @@ def _calibrate(args: argparse.Namespace) -> int:
             print(f"data {line}")
         fwd = bundle.build_forward()
         old = bundle.tau_delta
-        new = recalibrate_tau_delta(fwd, old, bundle.state_spec, data.states, data.actions, data.next_states,
-                                    args.quantile)
+        new = recalibrate_tau_delta(fwd, old, bundle.state_spec, states=data.states, actions=data.actions,
+                                    next_states=data.next_states, quantile=args.quantile)
         disc = one_step_discrepancies(fwd, data.states, data.actions, data.next_states)
     except (CoreError, StateSpecError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -322,7 +420,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     bundle.metrics = dict(bundle.metrics)
     bundle.metrics["tau_delta_calibration"] = {
         "data": [str(p) for p in args.data], "transitions": len(data),
-        "episodes": int(len(np.unique(data.episode_ids))), "successful_only": not args.all_episodes,
+        "episodes": len(np.unique(data.episode_ids)), "successful_only": not args.all_episodes,
         "previous": old.to_dict(), "flagged_before": before, "flagged_after": after,
     }
     args.out.mkdir(parents=True, exist_ok=True)

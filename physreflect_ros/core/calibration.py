@@ -157,6 +157,7 @@ def recalibrate_tau_delta(
     forward_model: torch.nn.Module,
     previous: TauDelta,
     spec: StateSpec,
+    *,
     states: np.ndarray,
     actions: np.ndarray,
     next_states: np.ndarray,

@@ -228,3 +228,45 @@ def add_to_metrics(path: str | Path, ev: dict[str, Any], train_wall_s: float, to
     data["eval"] = ev
     data["wall_s"] = {"train": round(train_wall_s, 1), "total_with_eval_set": round(total_wall_s, 1)}
     p.write_text(json.dumps(data, indent=2, default=float))
+
+
+def _calibration_stats(e_ok: np.ndarray, e_bad: np.ndarray, tau_e: float) -> tuple[float, float, float]:
+    return auroc(e_bad, e_ok), float(np.mean(e_bad <= tau_e)), float(np.mean(e_ok <= tau_e))
+
+
+def compare_calibration(
+    a: Any,
+    b: Any,
+    feasible: tuple[np.ndarray, np.ndarray],
+    infeasible: tuple[np.ndarray, np.ndarray],
+    *,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Checkpoint a vs b on the same labelled segments, with paired stratified-bootstrap 95% CIs.
+
+    a, b: CheckpointBundles. For each: AUROC, false-accept rate (infeasible with E <= its own tau_E)
+    and feasible-accept rate. Every resample draws feasible and infeasible rows with replacement
+    (each class separately) and scores both checkpoints on the same rows.
+    """
+    e = {}
+    for tag, bundle in (("a", a), ("b", b)):
+        scorer = bundle.build_scorer()
+        e[tag] = (segment_energies(scorer, *feasible), segment_energies(scorer, *infeasible), float(bundle.tau_e))
+    names = ("auroc", "false_accept", "feasible_accept")
+    point = {tag: _calibration_stats(*e[tag]) for tag in ("a", "b")}
+    rng = np.random.default_rng(seed)
+    n_ok, n_bad = len(e["a"][0]), len(e["a"][1])
+    diffs = np.empty((n_boot, 3))
+    for i in range(n_boot):
+        io, ib = rng.integers(0, n_ok, n_ok), rng.integers(0, n_bad, n_bad)
+        sa = _calibration_stats(e["a"][0][io], e["a"][1][ib], e["a"][2])
+        sb = _calibration_stats(e["b"][0][io], e["b"][1][ib], e["b"][2])
+        diffs[i] = np.subtract(sa, sb)
+    out: dict[str, float] = {"n_feasible": float(n_ok), "n_infeasible": float(n_bad)}
+    for j, name in enumerate(names):
+        lo, hi = np.percentile(diffs[:, j], [2.5, 97.5])
+        out[f"{name}_a"], out[f"{name}_b"] = point["a"][j], point["b"][j]
+        out[f"{name}_diff"] = point["a"][j] - point["b"][j]
+        out[f"{name}_diff_lo"], out[f"{name}_diff_hi"] = float(lo), float(hi)
+    return out

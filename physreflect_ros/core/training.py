@@ -274,6 +274,10 @@ class Phase1Config:
     lambda_dyn: float = 1.0
     lambda_inv: float = 1.0
     lambda_cyc: float = 1.0  # 0 gives the -CT ablation (checkpoint variant "ct")
+    # steps of L_cyc: 1 is eq. (8) exactly, ||a_t - G(s_t, F(s_t, a_t))|| on recorded transitions;
+    # H > 1 also applies it along F's own H-step rollout of recorded segments, G(s^_h, F(s^_h, a_h)),
+    # the predicted states E_feas scores (eqs. 2-5), where a one-step cycle never trains G
+    cycle_horizon: int = 1
     lambda_feas: float = 0.01
     hidden: tuple[int, ...] = (256, 256)  # F and G
     policy_hidden: tuple[int, ...] = (256, 256)
@@ -312,6 +316,7 @@ class Phase1Config:
             "align_samples_per_component",
             "n_components",
             "text_dim",
+            "cycle_horizon",
         )
         for name in ints_pos:
             v = getattr(self, name)
@@ -580,6 +585,9 @@ def train_phase1(
             optim.load_state_dict(optim_state)
         optim_state = None
         starts = data.segment_starts(config.horizon)
+        # -CT draws nothing extra, so its batches (and checkpoint) do not depend on cycle_horizon
+        rollout_cyc = stage != "align" and config.lambda_cyc > 0 and config.cycle_horizon > 1
+        cyc_starts = data.segment_starts(config.cycle_horizon) if rollout_cyc else starts
         if stage == "align" and starts.size == 0:
             msg = f"D_hq has no {config.horizon}-step segments for policy alignment"
             raise DatasetError(msg)
@@ -608,6 +616,12 @@ def train_phase1(
                     rows = perm[(step * bs) % len(data) :][:bs]
                     s, a, sn = to_t(data.states[rows]), to_t(data.actions[rows]), to_t(data.next_states[rows])
                     terms["dyn"], terms["inv"], terms["cyc"] = feasibility_losses(fwd, inv, s, a, sn)
+                    if rollout_cyc and cyc_starts.size:
+                        # as many cycle terms as the transition batch: bs / H segments of H steps
+                        rows_c = cyc_starts[rng.integers(0, cyc_starts.size, size=max(1, bs // config.cycle_horizon))]
+                        s0c, segc, _ = data.segments(config.cycle_horizon, rows_c)
+                        _, _, resid = rollout_energy(fwd, inv, to_t(s0c), to_t(segc))
+                        terms["cyc"] = resid.square().mean()
                     loss = config.lambda_dyn * terms["dyn"] if stage == "joint" else terms["dyn"]
                     loss = loss + config.lambda_inv * terms["inv"] + config.lambda_cyc * terms["cyc"]
                 if stage != "refine":

@@ -257,3 +257,96 @@ def build_eval_set(
         held, h, pos_s, pos_g, inf.states[y], inf.segments[y], inf.kinds[y], inf.reasons[y], inf.tasks[y],
         inf.states[~y], inf.segments[~y], meta,
     )
+
+
+@dataclass
+class CandidateSet:
+    """Policy-sampled candidate segments from held-out expert states, labelled by their simulated outcome.
+
+    Unlike the eval set's perturbations, these are the segments the selector actually ranks at run
+    time, so the energy's calibration on them is what feasibility selection lives with.
+    """
+
+    states: np.ndarray  # (N,D)
+    segments: np.ndarray  # (N,H,7)
+    infeasible: np.ndarray  # (N,) bool
+    reasons: np.ndarray  # (N,) str
+    tasks: np.ndarray  # (N,) str
+    meta: dict[str, Any]
+
+    def save(self, path: Any) -> None:
+        """Write as a compressed .npz (no pickles)."""
+        import json
+
+        np.savez_compressed(path, states=self.states, segments=self.segments, infeasible=self.infeasible,
+                            reasons=self.reasons.astype(np.str_), tasks=self.tasks.astype(np.str_),
+                            meta_json=np.asarray(json.dumps(self.meta)))
+
+    @classmethod
+    def load(cls, path: Any) -> CandidateSet:
+        """Read a file written by save."""
+        import json
+
+        with np.load(path, allow_pickle=False) as z:
+            return cls(z["states"], z["segments"], z["infeasible"].astype(bool), z["reasons"], z["tasks"],
+                       json.loads(str(z["meta_json"])))
+
+
+def build_candidate_set(
+    hq_paths: Sequence[Any],
+    spec: Any,
+    config: Any,
+    policy: Any,
+    *,
+    k: int = 8,
+    stride: int = 8,
+    temperature: float = 1.0,
+    seed: int = 0,
+    thresholds: OutcomeThresholds | None = None,
+    progress: bool = False,
+) -> CandidateSet:
+    """K policy candidates at every `stride`-th held-out D_hq segment start (train_phase1's split),
+    each executed from the saved simulator state and labelled like the eval set's segments."""
+    from physreflect_ros.bag.dataset import load_bags_with_sim_states
+    from physreflect_ros.sim.env import make_env
+
+    ds, rep, sims = load_bags_with_sim_states(list(hq_paths), spec, successful_only=True)
+    _, held = ds.split_episodes(config.holdout_fraction, config.seed)
+    held_rows = np.nonzero(np.isin(ds.episode_ids, np.unique(held.episode_ids)))[0]
+    if held_rows.size == 0:
+        msg = "the held-out split of D_hq is empty (holdout_fraction too small for the episode count)"
+        raise ValueError(msg)
+    h = int(config.horizon)
+    chosen = held.segment_starts(h)[::stride]
+    ep_task = {e.episode: e.task for e in rep.episodes}
+    rng = np.random.default_rng(seed)
+    envs: dict[str, Any] = {}
+    rows: dict[str, list[Any]] = {k_: [] for k_ in ("s", "g", "y", "r", "t")}
+    for n, i in enumerate(chosen):
+        task = ep_task[int(held.episode_ids[i])]
+        env = envs.get(task)
+        if env is None:
+            env = envs[task] = make_env(task, 0)
+        instr = held.instructions[int(held.instruction_ids[i])]
+        cands = policy.sample(held.states[i], instr, k=k, horizon=h, temperature=temperature, rng=rng)
+        for c in np.asarray(cands, dtype=np.float32):
+            env.set_sim_state(np.asarray(sims[int(held_rows[i])], dtype=np.float64))
+            out = execute_and_label(env, c, thresholds)
+            rows["s"].append(np.asarray(held.states[i], dtype=np.float32))
+            rows["g"].append(c)
+            rows["y"].append(out.infeasible)
+            rows["r"].append("+".join(out.reasons))
+            rows["t"].append(task)
+        if progress and (n + 1) % 50 == 0:
+            print(f"candidate set: {n + 1}/{len(chosen)} states", flush=True)
+    if not rows["s"]:
+        msg = "no held-out segment starts to sample candidates from"
+        raise ValueError(msg)
+    th = thresholds or OutcomeThresholds()
+    y = np.asarray(rows["y"], dtype=bool)
+    meta = {"hq": [str(p) for p in hq_paths], "k": k, "stride": stride, "temperature": temperature, "seed": seed,
+            "holdout_fraction": config.holdout_fraction, "split_seed": config.seed, "states": len(chosen),
+            "infeasible": int(y.sum()), "candidates": int(y.size),
+            "thresholds": {"penetration_m": th.penetration_m, "force_n": th.force_n, "slip_mps": th.slip_mps}}
+    return CandidateSet(np.stack(rows["s"]), np.stack(rows["g"]), y, np.asarray(rows["r"], dtype=np.str_),
+                        np.asarray(rows["t"], dtype=np.str_), meta)

@@ -93,11 +93,12 @@ def test_recalibrate_keeps_scale_and_rejects_empty_or_nan() -> None:
     prev = TauDelta(1.0, {"pos": 1.0}, [2.0, 2.0], 0.95)
     s = np.zeros((100, 2), dtype=np.float32)
     nxt = np.tile(np.array([[6.0, 8.0]], dtype=np.float32), (100, 1))  # delta norm 10, scaled 5
-    td = recalibrate_tau_delta(Still(), prev, spec, s, np.zeros((100, 1), np.float32), nxt)
+    td = recalibrate_tau_delta(Still(), prev, spec, states=s, actions=np.zeros((100, 1), np.float32), next_states=nxt)
     assert td.scale == [2.0, 2.0] and td.global_ == pytest.approx(5.0) and td.quantile == 0.95
     with pytest.raises(ShapeError):
-        recalibrate_tau_delta(Still(), prev, spec, s[:0], np.zeros((0, 1), np.float32), nxt[:0])
+        recalibrate_tau_delta(Still(), prev, spec, states=s[:0], actions=np.zeros((0, 1), np.float32),
+                              next_states=nxt[:0])
     bad = nxt.copy()
     bad[3, 0] = np.nan
     with pytest.raises(ConfigError):
-        recalibrate_tau_delta(Still(), prev, spec, s, np.zeros((100, 1), np.float32), bad)
+        recalibrate_tau_delta(Still(), prev, spec, states=s, actions=np.zeros((100, 1), np.float32), next_states=bad)

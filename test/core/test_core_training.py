@@ -199,3 +199,20 @@ def test_cosine_lr_decay_runs_and_is_deterministic(toy_data, tmp_path: Path) -> 
         return [{k: v for k, v in r.items() if k != "seconds"} for r in hist]
 
     assert strip(again.metrics["history"]) == strip(ref.metrics["history"])
+
+
+def test_rollout_cycle_loss_option(toy_data, tmp_path: Path) -> None:
+    """cycle_horizon > 1 changes what L_cyc measures; -CT ignores it, bit for bit."""
+    with pytest.raises(ConfigError, match="cycle_horizon"):
+        Phase1Config(cycle_horizon=0)
+    mix, hq = toy_data
+    spec = toy_state_spec()
+    kw = dict(epochs_joint=2, epochs_refine=1, epochs_align=0, max_steps_per_epoch=6)
+    one = train_phase1(small_config(**kw), mix, hq, spec, tmp_path / "h1", progress=False)
+    roll = train_phase1(small_config(cycle_horizon=4, **kw), mix, hq, spec, tmp_path / "h4", progress=False)
+    assert roll.metrics["history"][0]["cyc"] != pytest.approx(one.metrics["history"][0]["cyc"], rel=1e-6)
+    ct_kw = dict(lambda_cyc=0.0, **kw)
+    ct1 = train_phase1(small_config(**ct_kw), mix, hq, spec, tmp_path / "c1", progress=False)
+    ct4 = train_phase1(small_config(cycle_horizon=4, **ct_kw), mix, hq, spec, tmp_path / "c4", progress=False)
+    for a, b in zip(ct1.forward_model.state_dict().values(), ct4.forward_model.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
