@@ -98,7 +98,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder; one bag folder per task inside")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--policy", type=Path, default=None, help="models dir for policy rollouts in mix (variant base)")
-    p.add_argument("--disturbances", default="none", help="disturbance level: none (default), mild, strong")
+    p.add_argument("--disturbances", default="none",
+                   help="disturbance level: none (default), mild, strong, or mild_noise / strong_noise (only the "
+                        "sensor and actuator noise of that level, for `train calibrate`)")
     p.add_argument("--no-sim-state", action="store_true", help="do not store the simulator state per step")
     p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
     p.add_argument("--json", action="store_true", help="print the per-task summary as one JSON object")

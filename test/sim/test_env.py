@@ -194,3 +194,18 @@ def test_explicit_arm_mjcf_path() -> None:
 
     env = make_env("table_busy", 0, mjcf_path=str(DEFAULT_ARM))
     assert env.step(np.zeros(7)).info["warnings"] == {}
+
+
+def test_noise_only_levels_keep_a_levels_noise_and_drop_its_failure_causes() -> None:
+    from dataclasses import fields
+
+    from physreflect_ros.sim.disturbances import LEVELS, NOISE_KEYS, resolve
+
+    for name in ("mild", "strong"):
+        full, noise = LEVELS[name], resolve(f"{name}_noise")
+        for f in fields(full):
+            if f.name == "tags":
+                continue
+            expect = getattr(full, f.name) if f.name in NOISE_KEYS else getattr(LEVELS["none"], f.name)
+            assert getattr(noise, f.name) == expect, (name, f.name)
+        assert noise.active and noise.push == 0 and noise.slip == 0 and noise.sensor_noise > 0
