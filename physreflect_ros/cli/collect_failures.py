@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from physreflect_ros.cli.collect import EPISODE_ID_STRIDE, TASK_IDS, episode_seed, task_list
+from physreflect_ros.cli.levels import LEVEL_NAMES
 
 VARIANT = "no_reflection"
 CUSTOM_KEY = "physreflect.collect"
@@ -48,7 +49,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--task", default="all", help=f"one of {', '.join(TASK_IDS)} or 'all' (default)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task (default 10)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
-    p.add_argument("--disturb", choices=("none", "mild", "strong"), default="none",
+    p.add_argument("--disturb", choices=LEVEL_NAMES, default="none",
                    help="disturbance level (default none)")
     p.add_argument("--models", type=Path, default=Path("models"), help="folder with full/ (default models)")
     p.add_argument("--out", type=Path, default=Path("bags/failures"),

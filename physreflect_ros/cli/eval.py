@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from physreflect_ros.cli.levels import LEVEL_NAMES
+
 # literal copies (checked against the sources by test/eval): importing those modules costs torch/MuJoCo
 TASKS = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")
 VARIANTS = ("base", "no_reflection", "no_feasibility", "no_cycle_training", "full")
@@ -32,7 +34,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--episodes", type=int, default=20, help="episodes per task, variant and base seed (default 20)")
     p.add_argument("--seeds", default=DEFAULT_SEEDS,
                    help=f"base seed or comma list of base seeds (default {DEFAULT_SEEDS}: 5 x 20 = 100 per cell)")
-    p.add_argument("--disturb", choices=("none", "mild", "strong"), default="none", help="disturbance level")
+    p.add_argument("--disturb", choices=LEVEL_NAMES, default="none", help="disturbance level")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes, in-process mode (default 1)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--graph", dest="mode", action="store_const", const="graph",

@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from physreflect_ros.cli.levels import LEVEL_NAMES
+
 TASKS = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")
 VARIANTS = ("base", "no_reflection", "no_feasibility", "no_cycle_training", "full")
 # = policies.remote.config.BACKENDS (a test keeps them equal; not imported, so --help stays fast)
@@ -24,7 +26,7 @@ def add_graph_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--models", type=Path, default=Path("models"), help="folder with full/ and ct/ checkpoints")
     p.add_argument("--params", type=Path, action="append", default=[],
                    help="extra ROS 2 parameter file(s), applied after params/<node>.yaml")
-    p.add_argument("--disturb", choices=("none", "mild", "strong"), default=None, help="disturbance level")
+    p.add_argument("--disturb", choices=LEVEL_NAMES, default=None, help="disturbance level")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: this run's own)")
     p.add_argument("--log-dir", type=Path, default=None, help="node logs (default: <bag>.logs or logs/<time>)")
     p.add_argument("--on-death", choices=("stop", "restart", "ignore"), default="stop",

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from physreflect_ros.cli.levels import LEVEL_NAMES
+
 DISTURB_KEY = "physreflect.collect"
 
 
@@ -43,7 +45,7 @@ def add_parsers(sub: Any) -> None:
                    help="failures to search a corrective action for (random subset; 0 = none, reflector only; "
                         "default 400)")
     p.add_argument("--max-failures", type=int, default=0, help="label at most this many failures (0 = all)")
-    p.add_argument("--disturb", choices=("auto", "none", "mild", "strong"), default="auto",
+    p.add_argument("--disturb", choices=("auto", *LEVEL_NAMES), default="auto",
                    help="disturbance level of the corrective rollouts (auto: from each bag's metadata, default)")
     p.add_argument("--criterion", choices=("any", "discrepancy", "progress"), default="any",
                    help="what resolves a failure: delta within tau_delta, a stage completed, or either (default)")
@@ -75,7 +77,7 @@ def add_parsers(sub: Any) -> None:
     e.add_argument("--tasks", default="all", help="comma list of tasks or 'all' (default)")
     e.add_argument("--episodes", type=int, default=10, help="episodes per task and base seed (default 10)")
     e.add_argument("--seeds", default="1000", help="base seed(s), comma list (default 1000)")
-    e.add_argument("--disturb", choices=("none", "mild", "strong"), default="strong", help="default strong")
+    e.add_argument("--disturb", choices=LEVEL_NAMES, default="strong", help="default strong")
     e.add_argument("--out", type=Path, default=Path("results/phase2"), help="output folder (resumable)")
     e.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     e.add_argument("--max-steps", type=int, default=0, help="step cap per episode (0 = the task's own)")

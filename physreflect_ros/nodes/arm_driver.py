@@ -65,6 +65,7 @@ from physreflect_ros.robot.contract import (
     gripper_command,
 )
 from physreflect_ros.robot.segments import ACTION_LIMIT
+from physreflect_ros.sim.disturbances import LEVEL_NAMES
 from physreflect_ros.sim.physics import FINGER_JOINTS
 
 # ACTION_LIMIT (robot/segments.py): the bounds a command must respect to run at all (m, rad); the
@@ -77,7 +78,7 @@ _TIME_TOL_S = 2e-3  # how far a point's time_from_start may be off the 0.1 s con
 PARAMS = (
     Param("task", "drawer_cycle", "task of the episodes (an EpisodeCommand may name another)",
           choices=("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")),
-    Param("disturbances", "none", "disturbance level: none, mild, strong", choices=("none", "mild", "strong")),
+    Param("disturbances", "none", f"disturbance level: {', '.join(LEVEL_NAMES)}", choices=LEVEL_NAMES),
     Param("mjcf_path", "", "another arm MJCF (same naming contract as sim/assets/panda_arm.xml); '' = ours"),
     Param("watchdog_timeout_s", 1.0, "hold position when no valid command arrives for this long (s)",
           low=0.05, high=60.0),

@@ -82,6 +82,11 @@ LEVELS: dict[str, DisturbanceConfig] = {
 NOISE_KEYS = ("actuator_noise", "actuator_bias", "sensor_noise")
 for _name in ("mild", "strong"):
     LEVELS[f"{_name}_noise"] = DisturbanceConfig(**{k: getattr(LEVELS[_name], k) for k in NOISE_KEYS})
+# strong's pushes alone: a failure that is plainly visible in the state (the object moves) and that a
+# policy can recover from, without the noise and the friction/mass changes that make most of strong's
+# failures unrecoverable for any sampling strategy
+LEVELS["push"] = DisturbanceConfig(push=LEVELS["strong"].push, push_prob=LEVELS["strong"].push_prob)
+LEVEL_NAMES: tuple[str, ...] = tuple(LEVELS)
 DEFAULT_STRONG = "strong"
 
 

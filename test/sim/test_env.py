@@ -209,3 +209,10 @@ def test_noise_only_levels_keep_a_levels_noise_and_drop_its_failure_causes() -> 
             expect = getattr(full, f.name) if f.name in NOISE_KEYS else getattr(LEVELS["none"], f.name)
             assert getattr(noise, f.name) == expect, (name, f.name)
         assert noise.active and noise.push == 0 and noise.slip == 0 and noise.sensor_noise > 0
+
+
+def test_cli_level_names_match_the_simulator_levels() -> None:
+    from physreflect_ros.cli.levels import LEVEL_NAMES as CLI_LEVELS
+    from physreflect_ros.sim.disturbances import LEVEL_NAMES, LEVELS
+
+    assert CLI_LEVELS == LEVEL_NAMES == tuple(LEVELS)
