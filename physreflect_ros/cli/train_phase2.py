@@ -107,7 +107,7 @@ def bag_disturbances(bag: str) -> str | None:
         level = json.loads(custom.get(DISTURB_KEY, "{}")).get("disturbances")
     except (json.JSONDecodeError, AttributeError):
         return None
-    return str(level) if level in ("none", "mild", "strong") else None
+    return str(level) if level in LEVEL_NAMES else None
 
 
 def failure_cases(d_fail: dict[str, Any], rows: np.ndarray, disturb: str, say: Any) -> list[Any]:

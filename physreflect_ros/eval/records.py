@@ -16,12 +16,13 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from physreflect_ros.cli.levels import LEVEL_NAMES
 from physreflect_ros.eval.errors import EvalError
 
 TASKS = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")
 VARIANTS = ("base", "no_reflection", "no_feasibility", "no_cycle_training", "full")
 EXPERT = "expert"  # the scripted expert's row: an upper bound, not an ablation
-DISTURBANCE_LEVELS = ("none", "mild", "strong")
+DISTURBANCE_LEVELS = LEVEL_NAMES
 EPISODES_FILE = "episodes.jsonl"
 RECORD_VERSION = 1
 # per-step fields kept in every record (the histograms and the recovery statistics are built from them)

@@ -91,7 +91,7 @@ DEFAULT_STRONG = "strong"
 
 
 def resolve(disturbances: DisturbanceConfig | str | None) -> DisturbanceConfig:
-    """Accept a config, a level name ('none', 'mild', 'strong', 'mild_noise', 'strong_noise') or None (off)."""
+    """Accept a config, a level name (LEVEL_NAMES) or None (off)."""
     if disturbances is None:
         return LEVELS["none"]
     if isinstance(disturbances, DisturbanceConfig):
