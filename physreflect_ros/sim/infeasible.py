@@ -202,6 +202,20 @@ def build_infeasible_set(
     )
 
 
+def _heldout_with_sim_states(hq_paths: Sequence[Any], spec: Any, config: Any) -> tuple[Any, np.ndarray, list, Any]:
+    """train_phase1's held-out D_hq split re-read from the bags: (held-out dataset, their rows in the
+    full read, every row's saved sim state, the load report)."""
+    from physreflect_ros.bag.dataset import load_bags_with_sim_states
+
+    ds, rep, sims = load_bags_with_sim_states(list(hq_paths), spec, successful_only=True)
+    _, held = ds.split_episodes(config.holdout_fraction, config.seed)
+    held_rows = np.nonzero(np.isin(ds.episode_ids, np.unique(held.episode_ids)))[0]
+    if held_rows.size == 0:
+        msg = "the held-out split of D_hq is empty (holdout_fraction too small for the episode count)"
+        raise ValueError(msg)
+    return held, held_rows, sims, rep
+
+
 def build_eval_set(
     hq_paths: Sequence[Any],
     spec: Any,
@@ -218,15 +232,9 @@ def build_eval_set(
     start of the held-out episodes seeds one perturbed segment (kinds in rotation), executed from
     that saved state and labelled by its outcome.
     """
-    from physreflect_ros.bag.dataset import load_bags_with_sim_states
     from physreflect_ros.core.evaluation import EvalSet
 
-    ds, rep, sims = load_bags_with_sim_states(list(hq_paths), spec, successful_only=True)
-    _, held = ds.split_episodes(config.holdout_fraction, config.seed)
-    held_rows = np.nonzero(np.isin(ds.episode_ids, np.unique(held.episode_ids)))[0]
-    if held_rows.size == 0:
-        msg = "the held-out split of D_hq is empty (holdout_fraction too small for the episode count)"
-        raise ValueError(msg)
+    held, held_rows, sims, rep = _heldout_with_sim_states(hq_paths, spec, config)
     h = int(config.horizon)
     starts = held.segment_starts(h)
     pos_s, pos_g, _ = held.segments(h, starts)
@@ -307,15 +315,9 @@ def build_candidate_set(
 ) -> CandidateSet:
     """K policy candidates at every `stride`-th held-out D_hq segment start (train_phase1's split),
     each executed from the saved simulator state and labelled like the eval set's segments."""
-    from physreflect_ros.bag.dataset import load_bags_with_sim_states
     from physreflect_ros.sim.env import make_env
 
-    ds, rep, sims = load_bags_with_sim_states(list(hq_paths), spec, successful_only=True)
-    _, held = ds.split_episodes(config.holdout_fraction, config.seed)
-    held_rows = np.nonzero(np.isin(ds.episode_ids, np.unique(held.episode_ids)))[0]
-    if held_rows.size == 0:
-        msg = "the held-out split of D_hq is empty (holdout_fraction too small for the episode count)"
-        raise ValueError(msg)
+    held, held_rows, sims, rep = _heldout_with_sim_states(hq_paths, spec, config)
     h = int(config.horizon)
     chosen = held.segment_starts(h)[::stride]
     ep_task = {e.episode: e.task for e in rep.episodes}
