@@ -101,12 +101,14 @@ def test_calibrate_raises_tau_delta_for_noisy_runs_and_keeps_weights(
     assert flagged_fraction(old.tau_delta, STATE_SPEC, disc) > 0.5
     meta = json.loads((out / "metrics.json").read_text())["tau_delta_calibration"]
     assert meta["transitions"] == len(data) and meta["flagged_after"] == pytest.approx(after)
+    final = json.loads((out / "metrics.json").read_text())["final"]["tau_delta"]
+    assert final["global"] == pytest.approx(new.tau_delta.global_) == new.metrics["final"]["tau_delta"]["global"]
     assert (out / "eval_set.npz").is_file()  # the rest of the model dir travels with it
     assert main(["train", "calibrate", "--model", str(tmp_path / "missing"), "--data", str(noisy),
                  "--out", str(tmp_path / "x")]) == 1
 
 
-def test_candidate_set_labels_replay_and_eval_compare(
+def test_candidate_set_and_eval_compare(
     trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     import numpy as np
@@ -130,3 +132,19 @@ def test_candidate_set_labels_replay_and_eval_compare(
     lo, d, hi = (ev[f"compare_evalset_auroc_diff{x}"] for x in ("_lo", "", "_hi"))
     assert lo <= d <= hi
     assert main(["train", "eval", "--model", str(trained / "full"), "--compare", str(tmp_path / "none")]) == 1
+    # --candidates: a set with both classes (labels flipped on a copy of the sampled one) gives its keys
+    y = cs.infeasible.copy()
+    y[: max(1, len(y) // 3)] = True
+    y[-1] = False
+    CandidateSet(cs.states, cs.segments, y, cs.reasons, cs.tasks, cs.meta).save(tmp_path / "both.npz")
+    capsys.readouterr()
+    assert main(["train", "eval", "--model", str(trained / "full"), "--candidates", str(tmp_path / "both.npz"),
+                 "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert ev["candidates_n_infeasible"] == y.sum() and ev["candidates_n_feasible"] == (~y).sum()
+    assert 0.0 <= ev["candidates_auroc"] <= 1.0 and 0.0 <= ev["candidates_false_accept"] <= 1.0
+    one_class = CandidateSet(cs.states, cs.segments, np.zeros_like(y), cs.reasons, cs.tasks, cs.meta)
+    one_class.save(tmp_path / "one.npz")
+    assert main(["train", "eval", "--model", str(trained / "full"), "--candidates", str(tmp_path / "one.npz")]) == 1
+    with pytest.raises(SystemExit):
+        main(["train", "eval", "--model", str(trained / "full"), "--compare", str(trained / "ct"), "--bootstrap", "0"])

@@ -38,6 +38,8 @@ import zlib
 from pathlib import Path
 from typing import Any
 
+from physreflect_ros.cli.levels import LEVEL_NAMES
+
 TASK_IDS = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")
 # one code per data kind, so no two kinds share a scene; "failures" is collect-failures' (cli.collect_failures)
 KIND_CODE = {"hq": 0, "mix": 1, "eval": 2, "dart": 3, "failures": 4, "dagger": 5}
@@ -99,8 +101,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--policy", type=Path, default=None, help="models dir for policy rollouts in mix (variant base)")
     p.add_argument("--disturbances", default="none",
-                   help="disturbance level: none (default), mild, strong, or mild_noise / strong_noise (only the "
-                        "sensor and actuator noise of that level, for `train calibrate`)")
+                   help=f"disturbance level: {', '.join(LEVEL_NAMES)} (default none; mild_noise / strong_noise "
+                        "are only the sensor and actuator noise of that level, for `train calibrate`)")
     p.add_argument("--no-sim-state", action="store_true", help="do not store the simulator state per step")
     p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
     p.add_argument("--json", action="store_true", help="print the per-task summary as one JSON object")

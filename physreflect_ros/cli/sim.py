@@ -11,6 +11,8 @@ import os
 import sys
 from typing import Any
 
+from physreflect_ros.cli.levels import LEVEL_NAMES
+
 TASK_CHOICES = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly", "all")
 
 
@@ -127,7 +129,7 @@ def register(subparsers: Any) -> None:
         const="strong",
         default=None,
         metavar="LEVEL",
-        help="disturbance level: none, mild, strong (default when given without a value: strong)",
+        help=f"disturbance level: {', '.join(LEVEL_NAMES)} (default when given without a value: strong)",
     )
     p.add_argument("--noisy", action="store_true", help="use the noisy expert (action noise, aiming bias)")
     p.add_argument("--json", action="store_true", help="print a JSON report")

@@ -14,6 +14,17 @@ from typing import Any
 import numpy as np
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {v}")
+    return v
+
+
 def register(subparsers: Any) -> None:
     """Add the `train` parser and its nested subcommands."""
     p = subparsers.add_parser(
@@ -66,7 +77,8 @@ def register(subparsers: Any) -> None:
     ev.add_argument("--compare", type=Path, default=None,
                     help="second model dir (e.g. models/ct): paired bootstrap CIs of the differences in AUROC, "
                          "false-accept and feasible-accept rate on the same segments")
-    ev.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples for --compare (default 2000)")
+    ev.add_argument("--bootstrap", type=_positive_int, default=2000,
+                    help="bootstrap resamples for --compare (default 2000)")
     ev.add_argument("--json", action="store_true", help="print one flat JSON object")
     ev.set_defaults(func=_eval)
 
@@ -274,9 +286,10 @@ def _eval(args: argparse.Namespace) -> int:
 
 def _eval_extras(args: argparse.Namespace, ckpt: Path, es: Any, ev: dict[str, Any]) -> list[tuple[str, Any]]:
     """--candidates and --compare: adds flat keys to ev, returns the comparisons to print."""
+    if args.candidates is None and args.compare is None:
+        return []
     from physreflect_ros.core import evaluation as evalset
     from physreflect_ros.core.checkpoint import load_checkpoint
-    from physreflect_ros.sim.infeasible import CandidateSet
 
     a = load_checkpoint(ckpt)
     sets: list[tuple[str, str, tuple[Any, Any], tuple[Any, Any]]] = [
@@ -284,6 +297,8 @@ def _eval_extras(args: argparse.Namespace, ckpt: Path, es: Any, ev: dict[str, An
          (es.neg_states, es.neg_segments)),
     ]
     if args.candidates is not None:
+        from physreflect_ros.sim.infeasible import CandidateSet
+
         cs = CandidateSet.load(args.candidates)
         y = cs.infeasible
         if y.all() or not y.any():
@@ -397,7 +412,10 @@ def _calibrate(args: argparse.Namespace) -> int:
     from physreflect_ros.core.errors import CoreError
     from physreflect_ros.core.state_spec import StateSpecError
 
-    src = args.model if args.model.is_dir() else args.model.parent
+    if not args.model.is_dir():
+        print(f"error: --model {args.model} is not a model directory (one holding checkpoint.pt)", file=sys.stderr)
+        return 1
+    src = args.model
     try:
         bundle = load_checkpoint(src / "checkpoint.pt")
         if bundle.tau_delta is None:
@@ -418,6 +436,9 @@ def _calibrate(args: argparse.Namespace) -> int:
     before, after = flagged_fraction(old, bundle.state_spec, disc), flagged_fraction(new, bundle.state_spec, disc)
     bundle.tau_delta = new
     bundle.metrics = dict(bundle.metrics)
+    if isinstance(bundle.metrics.get("final"), dict):
+        # the final block reports the tolerance in force, so it follows the recalibration
+        bundle.metrics["final"] = {**bundle.metrics["final"], "tau_delta": new.to_dict()}
     bundle.metrics["tau_delta_calibration"] = {
         "data": [str(p) for p in args.data], "transitions": len(data),
         "episodes": len(np.unique(data.episode_ids)), "successful_only": not args.all_episodes,
@@ -432,6 +453,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     mpath = args.out / "metrics.json"
     metrics = json.loads(mpath.read_text()) if mpath.is_file() else {}
     metrics["tau_delta_calibration"] = bundle.metrics["tau_delta_calibration"]
+    if isinstance(metrics.get("final"), dict):
+        metrics["final"]["tau_delta"] = new.to_dict()
     mpath.write_text(json.dumps(metrics, indent=2, default=float))
     print(f"{len(data)} transitions of {bundle.metrics['tau_delta_calibration']['episodes']} episodes: "
           f"tau_delta global {old.global_:.4g} -> {new.global_:.4g}; steps flagged {100 * before:.1f}% -> "

@@ -249,6 +249,9 @@ def compare_calibration(
     and feasible-accept rate. Every resample draws feasible and infeasible rows with replacement
     (each class separately) and scores both checkpoints on the same rows.
     """
+    if n_boot < 1:
+        msg = f"compare_calibration needs n_boot >= 1, got {n_boot}"
+        raise ShapeError(msg)
     e = {}
     for tag, bundle in (("a", a), ("b", b)):
         scorer = bundle.build_scorer()
