@@ -425,11 +425,9 @@ def _calibrate(args: argparse.Namespace) -> int:
         data, _ = load_dataset(args.data, bundle.state_spec, successful_only=not args.all_episodes, report=rep)
         for line in rep.lines():
             print(f"data {line}")
-        fwd = bundle.build_forward()
         old = bundle.tau_delta
-        new = recalibrate_tau_delta(fwd, old, bundle.state_spec, states=data.states, actions=data.actions,
-                                    next_states=data.next_states, quantile=args.quantile)
-        disc = one_step_discrepancies(fwd, data.states, data.actions, data.next_states)
+        disc = one_step_discrepancies(bundle.build_forward(), data.states, data.actions, data.next_states)
+        new = recalibrate_tau_delta(old, bundle.state_spec, disc, args.quantile)
     except (CoreError, StateSpecError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

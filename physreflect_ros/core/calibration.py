@@ -154,31 +154,25 @@ def auroc(positive_scores: np.ndarray, negative_scores: np.ndarray) -> float:
 
 
 def recalibrate_tau_delta(
-    forward_model: torch.nn.Module,
-    previous: TauDelta,
-    spec: StateSpec,
-    *,
-    states: np.ndarray,
-    actions: np.ndarray,
-    next_states: np.ndarray,
-    quantile: float | None = None,
+    previous: TauDelta, spec: StateSpec, discrepancies: np.ndarray, quantile: float | None = None
 ) -> TauDelta:
-    """tau_delta again, from successful transitions recorded under the deployment's own conditions.
+    """tau_delta again, from discrepancies (N,D) of successful transitions recorded under the
+    deployment's own conditions (one_step_discrepancies of the checkpoint's F on them).
 
     Training calibrates on noise-free simulated steps; a deployment with sensor noise and actuator
     jitter then flags nearly every step. Recorded successful steps of that deployment (teleop or
     expert runs on the robot, or simulated runs with its noise model) give the tolerance it needs.
     The per-dim scale of the previous calibration is kept, so norms stay comparable.
     """
-    if len(states) == 0:
-        msg = "recalibrating tau_delta needs at least one transition"
+    d = np.asarray(discrepancies, dtype=np.float64)
+    if d.ndim != 2 or len(d) == 0:
+        msg = f"recalibrating tau_delta needs discrepancies (N>=1, D), got shape {d.shape}"
         raise ShapeError(msg)
-    disc = one_step_discrepancies(forward_model, states, actions, next_states)
-    if not np.all(np.isfinite(disc)):
+    if not np.all(np.isfinite(d)):
         msg = "recalibration data gives non-finite discrepancies (NaN or inf in the recorded states)"
         raise ConfigError(msg)
     scale = None if previous.scale is None else np.asarray(previous.scale, dtype=np.float64)
-    return calibrate_tau_delta(disc, spec, previous.quantile if quantile is None else quantile, scale)
+    return calibrate_tau_delta(d, spec, previous.quantile if quantile is None else quantile, scale)
 
 
 def flagged_fraction(tau: TauDelta, spec: StateSpec, discrepancies: np.ndarray) -> float:

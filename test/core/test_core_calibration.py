@@ -80,25 +80,17 @@ def test_flagged_fraction_matches_exceeded_row_by_row() -> None:
 
 
 def test_recalibrate_keeps_scale_and_rejects_empty_or_nan() -> None:
-    import torch
-
     from physreflect_ros.core.calibration import recalibrate_tau_delta
 
     spec = StateSpec(("a", "b"), {"pos": (0, 2)})
-
-    class Still(torch.nn.Module):
-        def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-            return s
-
     prev = TauDelta(1.0, {"pos": 1.0}, [2.0, 2.0], 0.95)
-    s = np.zeros((100, 2), dtype=np.float32)
-    nxt = np.tile(np.array([[6.0, 8.0]], dtype=np.float32), (100, 1))  # delta norm 10, scaled 5
-    td = recalibrate_tau_delta(Still(), prev, spec, states=s, actions=np.zeros((100, 1), np.float32), next_states=nxt)
+    disc = np.tile(np.array([[6.0, 8.0]]), (100, 1))  # delta norm 10, scaled by 2: 5
+    td = recalibrate_tau_delta(prev, spec, disc)
     assert td.scale == [2.0, 2.0] and td.global_ == pytest.approx(5.0) and td.quantile == 0.95
+    assert recalibrate_tau_delta(prev, spec, disc, quantile=0.5).quantile == 0.5
     with pytest.raises(ShapeError):
-        recalibrate_tau_delta(Still(), prev, spec, states=s[:0], actions=np.zeros((0, 1), np.float32),
-                              next_states=nxt[:0])
-    bad = nxt.copy()
+        recalibrate_tau_delta(prev, spec, disc[:0])
+    bad = disc.copy()
     bad[3, 0] = np.nan
     with pytest.raises(ConfigError):
-        recalibrate_tau_delta(Still(), prev, spec, states=s, actions=np.zeros((100, 1), np.float32), next_states=bad)
+        recalibrate_tau_delta(prev, spec, bad)
