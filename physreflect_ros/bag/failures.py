@@ -25,7 +25,9 @@ from typing import Any
 import numpy as np
 
 from physreflect_ros.bag.errors import BagError
-from physreflect_ros.bag.reader import ReadReport, iter_messages
+from physreflect_ros.bag.reader import ReadReport, is_finalized, iter_messages
+from physreflect_ros.bag.repair import repair_bag
+from physreflect_ros.bag.typestore import typestore
 from physreflect_ros.graph.records import TRANSITION_TYPE
 
 
@@ -88,11 +90,6 @@ def iter_failures(
     repair: bool = False, progress: Any = None, *, flagged: bool = False,
 ) -> Iterator[FailureRecord]:
     """Stream the failures of every bag (tau_delta None = the tolerance recorded with each step)."""
-    from physreflect_ros.bag.plain import from_rosbags
-    from physreflect_ros.bag.reader import is_finalized
-    from physreflect_ros.bag.repair import repair_bag
-    from physreflect_ros.bag.typestore import typestore
-
     rep = report if report is not None else ReplayReport()
     store = typestore()
     for bag in bags:
@@ -105,12 +102,15 @@ def iter_failures(
                 entry["repair"] = r.summary()
             read = ReadReport(bag)
             for m in iter_messages(bag, report=read, typenames=[TRANSITION_TYPE]):
-                rec = from_rosbags(store.deserialize_cdr(m.data, TRANSITION_TYPE), store)
+                msg: Any = store.deserialize_cdr(m.data, TRANSITION_TYPE)
                 entry["transitions"] += 1
                 rep.transitions += 1
                 if progress is not None:
                     progress.update(1)
-                verdict = is_failure(rec, tau_delta, flagged)
+                # fields are read off the deserialized message: converting every message to a plain
+                # dict first was most of the per-message cost
+                verdict = is_failure({"delta_norm": msg.delta_norm, "tau_delta": msg.tau_delta, "delta": msg.delta,
+                                      "discrepancy": msg.discrepancy}, tau_delta, flagged)
                 if verdict is None:
                     rep.unscored += 1
                     continue
@@ -118,32 +118,33 @@ def iter_failures(
                     continue
                 entry["failures"] += 1
                 rep.failures += 1
-                yield _record(rec, bag, m.topic, m.log_time, tau_delta)
+                yield _record(msg, bag, m.topic, m.log_time, tau_delta)
             if read.error:
                 entry["error"] = read.error
         except BagError as exc:  # unreadable bag: report it, go on with the others
             entry["error"] = str(exc)
 
 
-def _record(rec: dict[str, Any], bag: Path, topic: str, log_time: int, tau: float | None) -> FailureRecord:
-    n = int(rec["execute_steps"]) or 1
+def _record(msg: Any, bag: Path, topic: str, log_time: int, tau: float | None) -> FailureRecord:
+    """The FailureRecord of a deserialized Transition (read by attribute: no plain-dict conversion)."""
+    n = int(msg.execute_steps) or 1
     return FailureRecord(
-        s_t=np.asarray(rec["s_t"], dtype=np.float32),
-        a_fail=np.asarray(rec["actions"], dtype=np.float32).reshape(n, -1),
-        delta=np.asarray(rec["delta"], dtype=np.float32),
-        delta_norm=float(rec["delta_norm"]),
-        tau_delta=float(rec["tau_delta"]) if tau is None else float(tau),
-        instruction=str(rec["instruction"]),
-        guidance_token=str(rec["guidance_token"]),
-        task=str(rec["task"]),
-        variant=str(rec["variant"]),
+        s_t=np.asarray(msg.s_t, dtype=np.float32),
+        a_fail=np.asarray(msg.actions, dtype=np.float32).reshape(n, -1),
+        delta=np.asarray(msg.delta, dtype=np.float32),
+        delta_norm=float(msg.delta_norm),
+        tau_delta=float(msg.tau_delta) if tau is None else float(tau),
+        instruction=str(msg.instruction),
+        guidance_token=str(msg.guidance_token),
+        task=str(msg.task),
+        variant=str(msg.variant),
         provenance={"bag": str(bag), "topic": topic, "log_time_ns": int(log_time),
-                    "episode_id": int(rec["episode_id"]), "step_id": int(rec["step_id"])},
-        sim_state=np.asarray(rec["sim_state"], dtype=np.float64),
-        diagnostic_names=list(rec["diagnostic_names"]),
-        diagnostics=np.asarray(rec["diagnostics"], dtype=np.float32),
-        layout_digest=str(rec.get("layout_digest", "")),
-        s_next=np.asarray(rec["s_next"], dtype=np.float32),
+                    "episode_id": int(msg.episode_id), "step_id": int(msg.step_id)},
+        sim_state=np.asarray(msg.sim_state, dtype=np.float64),
+        diagnostic_names=list(msg.diagnostic_names),
+        diagnostics=np.asarray(msg.diagnostics, dtype=np.float32),
+        layout_digest=str(msg.layout_digest),
+        s_next=np.asarray(msg.s_next, dtype=np.float32),
     )
 
 
@@ -186,7 +187,9 @@ class ShardWriter:
         sim_arr = np.full((len(b), width), np.nan)
         for i, s in enumerate(sim):
             sim_arr[i, : s.size] = s
-        np.savez_compressed(
+        # uncompressed: zlib took about half of the replay's own time; the shards are a working
+        # dataset (a few MB per thousand failures), read back with np.load either way
+        np.savez(
             path,
             s_t=np.stack([r.s_t for r in b]),
             a_fail=np.stack([r.a_fail[0] for r in b]),  # the first executed action (what F predicted from)
@@ -226,6 +229,9 @@ def build_d_fail(
 
     from physreflect_ros.bag.dataset import find_bags
 
+    # the message types are built once per process, before wall_s starts, so wall_s and
+    # transitions_per_s measure the per-transition work, comparable across bag sizes
+    typestore()
     try:
         bags = sorted(find_bags(paths))
     except Exception as exc:
