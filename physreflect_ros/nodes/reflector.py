@@ -72,6 +72,11 @@ class ReflectorNode(DecisionNode):
         self.segments = {k: v for k, v in self.segments.items() if k[0] == keep}
         self.reports = {k: v for k, v in self.reports.items() if k[0] == keep}
         self.states = {k: v for k, v in self.states.items() if k[0] == keep}
+        # segments, reports and states of this episode can arrive before its START status; _try
+        # ignored them then, so the steps they complete are emitted now (else the sampler, which waits
+        # for step t's Transition before sampling t + 1, and with it the whole episode would stall)
+        for key in sorted(self.reports):
+            self._try(*key)
 
     @staticmethod
     def _bounded(store: dict[Any, Any]) -> None:
