@@ -22,6 +22,8 @@ from pathlib import Path
 
 from physreflect_ros.rosenv import ros_env
 
+PARENT_PID_ENV = "PHYSREFLECT_LAUNCHER_PID"  # read by nodes.common.run_node
+
 ON_DEATH_POLICIES = ("stop", "restart", "ignore")
 
 
@@ -94,6 +96,9 @@ class Launcher:
         self.log_dir = log_dir
         self.env = ros_env(domain_id)
         self.env["PYTHONUNBUFFERED"] = "1"
+        # nodes end themselves when this process is gone (nodes.common.run_node), so a launcher that is
+        # SIGKILLed (a test timeout, an OOM kill) leaves no node running on its domain
+        self.env[PARENT_PID_ENV] = str(os.getpid())
         self.on_death = on_death
         self.max_restarts = max_restarts
         self.stop_timeout_s = stop_timeout_s

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -15,6 +18,8 @@ from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedE
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from physreflect_ros.graph.launcher import PARENT_PID_ENV
 
 # QoS by stream: sensors best effort and shallow; decisions reliable; configuration latched
 SENSOR_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
@@ -127,9 +132,35 @@ def make_executor(node: Node | None = None) -> Executor:
     return StaticWaitSetExecutor(batch_s=float(getattr(node, "spin_batch_s", 0.0) or 0.0))
 
 
+PARENT_CHECK_S = 1.0
+
+
+def exit_with_launcher() -> threading.Thread | None:
+    """When started by our launcher, end this process like on SIGTERM once the launcher is gone.
+
+    A launcher killed with SIGKILL cannot stop its nodes; they would keep running on its DDS domain
+    (and an orphaned driver would feed joint_states to the next graph that picks that domain). The
+    SIGTERM goes through the usual shutdown, so a recorder still closes its bag.
+    """
+    text = os.environ.get(PARENT_PID_ENV, "")
+    if not text.isdigit():
+        return None
+    parent = int(text)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_CHECK_S)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    t = threading.Thread(target=watch, name="launcher-watch", daemon=True)
+    t.start()
+    return t
+
+
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     """Jazzy shutdown idiom around one node; a bad parameter exits 2 with the message, not a traceback."""
     rclpy.init(args=args)
+    exit_with_launcher()
     node: Node | None = None
     executor: Executor | None = None
     code = 0
