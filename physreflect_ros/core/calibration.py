@@ -165,10 +165,7 @@ def recalibrate_tau_delta(
     The per-dim scale of the previous calibration is kept, so norms stay comparable.
     """
     d = np.asarray(discrepancies, dtype=np.float64)
-    if d.ndim != 2 or len(d) == 0:
-        msg = f"recalibrating tau_delta needs discrepancies (N>=1, D), got shape {d.shape}"
-        raise ShapeError(msg)
-    if not np.all(np.isfinite(d)):
+    if not np.all(np.isfinite(d)):  # shapes are checked by calibrate_tau_delta
         msg = "recalibration data gives non-finite discrepancies (NaN or inf in the recorded states)"
         raise ConfigError(msg)
     scale = None if previous.scale is None else np.asarray(previous.scale, dtype=np.float64)
