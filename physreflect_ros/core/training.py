@@ -267,6 +267,10 @@ class Phase1Config:
     # per-step learning-rate schedule of stages (a) and (b): "none" (constant lr) or "cosine" (lr * 0.5 *
     # (1 + cos(pi * t / T)) over the stage's T steps; a function of the step index, so resuming is exact)
     lr_decay: str = "none"
+    # decay of an exponential moving average of the policy's weights over stage (a)'s steps; the policy
+    # leaves stage (a) with the average (0 = off: the last iterate). F and G are not averaged, and the
+    # average draws no random numbers, so F, G and tau_E are the same with and without it
+    policy_ema: float = 0.0
     max_steps_per_epoch: int = 0  # 0 = one full pass over the transitions
     align_steps_per_epoch: int = 100
     align_batch_size: int = 32
@@ -346,6 +350,9 @@ class Phase1Config:
                 raise ConfigError(msg)
         if self.policy_data not in ("mix", "hq"):
             msg = f"Phase1Config.policy_data must be 'mix' or 'hq', got {self.policy_data!r}"
+            raise ConfigError(msg)
+        if not 0 <= self.policy_ema < 1:
+            msg = f"Phase1Config.policy_ema must be in [0, 1), got {self.policy_ema}"
             raise ConfigError(msg)
         if self.lr_decay not in ("none", "cosine"):
             msg = f"Phase1Config.lr_decay must be 'none' or 'cosine', got {self.lr_decay!r}"
@@ -527,6 +534,10 @@ def train_phase1(
     state_path = out / "train_state.pt" if out is not None else None
     history: list[dict[str, Any]] = []
     done = {s: 0 for s in STAGES}
+    # the running average of the policy's floating-point weights during stage (a) (Phase1Config.policy_ema)
+    ema: dict[str, torch.Tensor] | None = None
+    if config.policy_ema > 0 and config.epochs_joint > 0:
+        ema = {k: v.detach().clone() for k, v in policy.state_dict().items() if v.is_floating_point()}
     optim_state: dict[str, Any] | None = None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -541,6 +552,9 @@ def train_phase1(
         history = list(saved["history"])
         done = {str(k): int(v) for k, v in saved["done"].items()}
         optim_state = saved.get("optim")
+        if ema is not None:
+            # after stage (a) the saved policy already is the average
+            ema = dict(saved["policy_ema"]) if done["joint"] < config.epochs_joint else None
         say(f"resuming from {state_path}: {done}")
 
     def save_state(optim: torch.optim.Optimizer) -> None:
@@ -556,6 +570,7 @@ def train_phase1(
                 "history": history,
                 "done": done,
                 "optim": optim.state_dict(),
+                **({"policy_ema": ema} if ema is not None else {}),
             },
             tmp,
         )
@@ -647,6 +662,11 @@ def train_phase1(
                 if config.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
                 optim.step()
+                if stage == "joint" and ema is not None:
+                    with torch.no_grad():
+                        cur = policy.state_dict()
+                        for k, v in ema.items():
+                            v.mul_(config.policy_ema).add_(cur[k], alpha=1.0 - config.policy_ema)
                 terms["total"] = loss.detach()
                 for k, v in terms.items():
                     sums[k] = sums.get(k, 0.0) + float(v.detach())
@@ -663,6 +683,10 @@ def train_phase1(
             }
             history.append(row)
             done[stage] = epoch + 1
+            if stage == "joint" and ema is not None and done[stage] == epochs[stage]:
+                # stage (a) ends with the averaged policy: later stages and the checkpoint start from it
+                policy.load_state_dict({**policy.state_dict(), **ema})
+                ema = None
             say(
                 f"{stage} epoch {epoch + 1}/{epochs[stage]}: "
                 + ", ".join(f"{k}={v:.4g}" for k, v in row.items() if isinstance(v, float))

@@ -49,6 +49,7 @@ from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
     SENSOR_QOS,
+    STEP_DATA_QOS,
     Param,
     Topics,
     advertise,
@@ -122,7 +123,7 @@ class ArmDriver(ArmEpisodeNode):
         import physreflect_ros.sim.env  # noqa: F401  (fail here, not at the first episode)
 
         self.pub_obs = advertise(self, ArmObservation, Topics.OBSERVATION, RELIABLE_QOS)
-        self.pub_report = advertise(self, StepReport, Topics.STEP_REPORT, RELIABLE_QOS)
+        self.pub_report = advertise(self, StepReport, Topics.STEP_REPORT, STEP_DATA_QOS)
         self.pub_status = advertise(self, EpisodeStatus, Topics.EPISODE_STATUS, LATCHED_QOS)
         self.pub_joints = advertise(self, JointState, Topics.JOINT_STATES, SENSOR_QOS)
         self.pub_wrench = advertise(self, WrenchStamped, Topics.WRENCH, SENSOR_QOS)

@@ -30,6 +30,18 @@ LATCHED_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
 )
 
+# state, executed segment and step report: the reflector needs all three of every step to emit its
+# Transition, and the sampler waits for that Transition before it samples the next step. Kept for
+# late joiners (transient local), because a reflector whose subscriptions matched only after step 0
+# was published never emitted step 0 and the episode stalled. Volatile subscribers (sampler,
+# recorder, a user's tools) match these publishers as usual; the reflector subscribes with both
+# durabilities (STEP_DATA_SUB_QOS), so a user's own volatile StepReport publisher still reaches it.
+STEP_DATA_QOS = QoSProfile(
+    depth=50, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+)
+STEP_DATA_SUB_QOS = (STEP_DATA_QOS, RELIABLE_QOS)
+
 
 class Topics:
     """Topic names of the graph (relative, so a namespace moves the whole graph)."""

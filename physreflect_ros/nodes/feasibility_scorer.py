@@ -18,6 +18,7 @@ from physreflect_msgs.msg import ActionSegment, CandidateSet, EnergyReport, Epis
 from physreflect_ros.msgconv import as_array
 from physreflect_ros.nodes.common import (
     RELIABLE_QOS,
+    STEP_DATA_QOS,
     EarlyMessages,
     Param,
     Topics,
@@ -48,7 +49,7 @@ class FeasibilityScorerNode(DecisionNode):
         self.key: tuple[int, int] | None = None  # (episode, step) of the open selection
         self.decided: set[tuple[int, int]] = set()
         self.pub_energy = advertise(self, EnergyReport, Topics.ENERGY, RELIABLE_QOS)
-        self.pub_action = advertise(self, ActionSegment, Topics.ACTION, RELIABLE_QOS)
+        self.pub_action = advertise(self, ActionSegment, Topics.ACTION, STEP_DATA_QOS)
         self.pub_resample = advertise(self, ResampleRequest, Topics.RESAMPLE, RELIABLE_QOS)
         subscribe(self, CandidateSet, Topics.CANDIDATES, self._on_candidates, RELIABLE_QOS)
 

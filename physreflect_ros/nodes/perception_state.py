@@ -16,6 +16,7 @@ from rclpy.node import Node
 from physreflect_ros.msgconv import as_array
 from physreflect_ros.nodes.common import (
     RELIABLE_QOS,
+    STEP_DATA_QOS,
     Param,
     RejectLog,
     Topics,
@@ -42,7 +43,7 @@ class PerceptionState(Node):
         self.history: list[Obs] = []
         self.episode_id: int | None = None
         self.rejects = RejectLog(self)
-        self.pub = advertise(self, AbstractState, Topics.STATE, RELIABLE_QOS)
+        self.pub = advertise(self, AbstractState, Topics.STATE, STEP_DATA_QOS)
         subscribe(self, ArmObservation, Topics.OBSERVATION, self._on_obs, RELIABLE_QOS)
         spec = STATE_SPEC
         self._names = list(spec.field_names)

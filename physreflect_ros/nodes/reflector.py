@@ -13,6 +13,7 @@ reflector of core.reflection) or `learned` (R_omega from `physreflect train phas
 
 from __future__ import annotations
 
+import collections
 import math
 import time
 from typing import Any
@@ -25,6 +26,7 @@ from physreflect_ros.graph.records import transition_record
 from physreflect_ros.msgconv import as_array, to_rclpy
 from physreflect_ros.nodes.common import (
     RELIABLE_QOS,
+    STEP_DATA_SUB_QOS,
     Topics,
     advertise,
     run_node,
@@ -58,9 +60,14 @@ class ReflectorNode(DecisionNode):
         self.done_steps: set[tuple[int, int]] = set()
         self.pub_guidance = advertise(self, Guidance, Topics.GUIDANCE, RELIABLE_QOS)
         self.pub_transition = advertise(self, Transition, Topics.TRANSITION, RELIABLE_QOS)
-        subscribe(self, ActionSegment, Topics.ACTION, self._on_segment, RELIABLE_QOS)
-        subscribe(self, StepReport, Topics.STEP_REPORT, self._on_report, RELIABLE_QOS)
-        subscribe(self, AbstractState, Topics.STATE, self._on_state, RELIABLE_QOS)
+        # each topic twice: transient local gets the graph's own publishers' history when this node
+        # matches late, volatile matches a user's volatile publishers (common.STEP_DATA_QOS). A
+        # message both deliver is seen twice: reports and states overwrite, segments are deduplicated
+        self.seen_segments: collections.OrderedDict[tuple[Any, ...], None] = collections.OrderedDict()
+        for qos in STEP_DATA_SUB_QOS:
+            subscribe(self, ActionSegment, Topics.ACTION, self._on_segment, qos)
+            subscribe(self, StepReport, Topics.STEP_REPORT, self._on_report, qos)
+            subscribe(self, AbstractState, Topics.STATE, self._on_state, qos)
 
     def _reject(self, what: str, why: str) -> None:
         self.rejects(what, why)
@@ -84,6 +91,13 @@ class ReflectorNode(DecisionNode):
             store.pop(next(iter(store)))
 
     def _on_segment(self, msg: ActionSegment) -> None:
+        ident = (msg.episode_id, msg.step_id, msg.header.stamp.sec, msg.header.stamp.nanosec,
+                 msg.candidate_index, bytes(np.asarray(msg.actions, dtype=np.float32)))
+        if ident in self.seen_segments:
+            return  # the same message through the other subscription
+        self.seen_segments[ident] = None
+        while len(self.seen_segments) > 4 * MAX_BUFFERED:
+            self.seen_segments.popitem(last=False)
         acts = np.asarray(msg.actions, dtype=np.float32)
         pred = np.asarray(msg.predicted_next_state, dtype=np.float32)
         key = (msg.episode_id, msg.step_id)

@@ -54,6 +54,7 @@ from physreflect_ros.nodes.common import (
     LATCHED_QOS,
     RELIABLE_QOS,
     SENSOR_QOS,
+    STEP_DATA_QOS,
     EarlyMessages,
     Param,
     ParameterError,
@@ -239,7 +240,7 @@ class TrajectoryBridge(ArmEpisodeNode):
             self.pub_gripper = advertise(self, Float64MultiArray, p["gripper_topic"], COMMAND_QOS)
         if self.managed:
             self.pub_obs = advertise(self, ArmObservation, Topics.OBSERVATION, RELIABLE_QOS)
-            self.pub_report = advertise(self, StepReport, Topics.STEP_REPORT, RELIABLE_QOS)
+            self.pub_report = advertise(self, StepReport, Topics.STEP_REPORT, STEP_DATA_QOS)
             self.pub_status = advertise(self, EpisodeStatus, Topics.EPISODE_STATUS, LATCHED_QOS)
             subscribe(self, EpisodeCommand, Topics.EPISODE_COMMAND, self._on_command, COMMAND_QOS)
         else:

@@ -216,3 +216,37 @@ def test_rollout_cycle_loss_option(toy_data, tmp_path: Path) -> None:
     ct4 = train_phase1(small_config(cycle_horizon=4, **ct_kw), mix, hq, spec, tmp_path / "c4", progress=False)
     for a, b in zip(ct1.forward_model.state_dict().values(), ct4.forward_model.state_dict().values(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_policy_ema_averages_the_policy_only_and_resumes(toy_data, tmp_path: Path) -> None:
+    """policy_ema swaps in averaged policy weights after stage (a); F/G stay bit-identical; resume is exact."""
+    with pytest.raises(ConfigError, match="policy_ema"):
+        Phase1Config(policy_ema=1.0)
+    mix, hq = toy_data
+    spec = toy_state_spec()
+    kw = dict(epochs_joint=2, epochs_refine=1, epochs_align=1, max_steps_per_epoch=6, align_steps_per_epoch=2)
+    last = train_phase1(small_config(**kw), mix, hq, spec, tmp_path / "last", progress=False)
+    ema_cfg = small_config(policy_ema=0.9, **kw)
+    avg = train_phase1(ema_cfg, mix, hq, spec, tmp_path / "ema", progress=False)
+    for a, b in ((last.forward_model, avg.forward_model), (last.inverse_model, avg.inverse_model)):
+        for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
+            assert torch.equal(x, y)
+    assert avg.tau_e == last.tau_e
+    diff = [not torch.equal(x, y) for x, y in zip(last.policy.state_dict().values(), avg.policy.state_dict().values(),
+                                                  strict=True)]
+    assert any(diff)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_first_epoch(msg: str) -> None:
+        # said before an epoch's state is saved: stopping at epoch 2 leaves epoch 1's state file
+        if msg.startswith("joint epoch 2/"):
+            raise Stop
+
+    with pytest.raises(Stop):
+        train_phase1(ema_cfg, mix, hq, spec, tmp_path / "cut", progress=False, log=stop_after_first_epoch)
+    assert "policy_ema" in torch.load(tmp_path / "cut" / "train_state.pt", weights_only=True)
+    resumed = train_phase1(ema_cfg, mix, hq, spec, tmp_path / "cut", progress=False)
+    for x, y in zip(avg.policy.state_dict().values(), resumed.policy.state_dict().values(), strict=True):
+        assert torch.allclose(x, y, atol=1e-6)
