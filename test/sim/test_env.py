@@ -216,3 +216,37 @@ def test_cli_level_names_match_the_simulator_levels() -> None:
     from physreflect_ros.sim.disturbances import LEVEL_NAMES, LEVELS
 
     assert CLI_LEVELS == LEVEL_NAMES == tuple(LEVELS)
+
+
+@pytest.mark.parametrize(("task", "body", "release"), [("table_busy", "target", 0), ("drawer_cycle", "object", 1)])
+def test_expert_lets_go_only_once_the_object_rests_on_the_floor(task: str, body: str, release: int) -> None:
+    """set_down: the expert opens the gripper over the container / drawer only when the floor has
+    stopped the object (a mid-air release point was one the cloned policy hovered around)."""
+    from physreflect_ros.sim.tasks.drawer_cycle import DRAWER_FLOOR
+    from physreflect_ros.sim.tasks.table_busy import FLOOR
+
+    for seed in (0, 1):
+        env = make_env(task, seed)
+        env.reset()
+        expert = make_expert(task)
+        opens = 0
+        closed = False
+        for _ in range(env.max_steps):
+            a = expert.act(env)
+            if closed and a[6] < 0.5:  # a release: the first open command after a closed one
+                if opens == release:
+                    t = env.task
+                    if task == "table_busy":
+                        floor, half = t.container[2] + FLOOR, t.target_half[2]
+                    else:
+                        floor, half = t.body_pos("drawer")[2] + DRAWER_FLOOR, t.obj_half[2]
+                    bottom = t.body_pos(body)[2] - half
+                    assert floor - 0.002 < bottom < floor + 0.003, (
+                        f"{task} seed {seed}: let go {bottom - floor:+.4f} m above the floor")
+                    break
+                opens += 1
+            closed = a[6] > 0.5
+            if env.step(a).done:
+                break
+        else:
+            pytest.fail(f"{task} seed {seed}: the expert never made release {release}")

@@ -303,6 +303,34 @@ def goto(
         yield move_action(env, t, grip, yaw=yaw, speed=speed, noise=noise)
 
 
+def set_down(
+    env: Env,
+    obj_pos: Callable[[], Vec],
+    half_z: float,
+    spot: Callable[[], Vec],
+    *,
+    noise: ExpertNoise | None = None,
+) -> Iterator[Action]:
+    """Carry the grasped object over spot (x, y, floor z) and lower it until it rests on the floor.
+
+    The expert lets go only once the floor has stopped the object (its bottom within 3 mm of the
+    floor), not at a height in free air: a cloned policy hovered around such a mid-air release
+    point and never let go, where the resting state (object stopped, fingers pressing) is one it
+    reaches and stays in. The in-hand offset of the object is compensated, as in shelf_insert.
+    """
+
+    def tcp_for(bottom: float) -> np.ndarray:
+        x, y, _ = spot()
+        off = np.asarray(obj_pos()) - env.physics.tcp_pos()
+        return np.array([x, y, bottom + half_z]) - off
+
+    yield from goto(env, lambda: tcp_for(float(spot()[2]) + 0.03), 1.0, tol=0.008, speed=0.025, noise=noise)
+    for _ in range(20):
+        if float(obj_pos()[2]) - half_z < float(spot()[2]) + 0.003:
+            break
+        yield move_action(env, tcp_for(float(spot()[2]) - 0.006), 1.0, speed=0.02, noise=noise)
+
+
 def hold(
     env: Env, grip: float, n: int, *, target: Vec | None = None, yaw: float = 0.0, noise: ExpertNoise | None = None
 ) -> Iterator[Action]:

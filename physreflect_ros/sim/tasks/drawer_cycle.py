@@ -8,7 +8,19 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from physreflect_ros.sim.physics import Physics
-from physreflect_ros.sim.tasks.base import COLORS, Action, ExpertNoise, Task, box, fmt, free_box, goto, hold, open_box
+from physreflect_ros.sim.tasks.base import (
+    COLORS,
+    Action,
+    ExpertNoise,
+    Task,
+    box,
+    fmt,
+    free_box,
+    goto,
+    hold,
+    open_box,
+    set_down,
+)
 
 if TYPE_CHECKING:
     from physreflect_ros.sim.env import Env
@@ -16,6 +28,7 @@ if TYPE_CHECKING:
 TRAVEL = 0.17  # m, slide range of the drawer
 OPEN_ENOUGH = 0.12  # m opening that counts as open (object fits through)
 HANDLE_LOCAL = np.array([-0.036, 0.0, 0.075])  # grasp point of the handle in the drawer frame
+DRAWER_FLOOR = 0.02  # m, top of the drawer box floor above the drawer frame (box z0 0.012 + floor 0.008)
 INNER = (0.095, 0.1)  # drawer interior half sizes (x, y), interior centred at x = 0.105 of the drawer frame
 
 
@@ -161,7 +174,9 @@ class DrawerCycle(Task):
         yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.14]), 1.0, tol=0.01, noise=noise)
         place = lambda dz: self.body_pos("drawer") + np.array([0.08, 0, dz])  # noqa: E731
         yield from goto(env, lambda: place(0.17), 1.0, tol=0.01, noise=noise)
-        yield from goto(env, lambda: place(0.035 + 2 * self.obj_half[2]), 1.0, tol=0.006, speed=0.025, noise=noise)
+        # rest the object on the drawer floor (DRAWER_FLOOR above the drawer body) and let go there
+        yield from set_down(env, lambda: self.body_pos("object"), float(self.obj_half[2]), lambda: place(DRAWER_FLOOR),
+                            noise=noise)
         yield from hold(env, 0.0, 4, noise=noise)
         yield from goto(env, lambda: place(0.2), 0.0, tol=0.01, noise=noise)
         yield from goto(env, lambda: self.handle_point() + up, 0.0, tol=0.01, noise=noise)

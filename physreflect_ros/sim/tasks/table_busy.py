@@ -8,13 +8,25 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from physreflect_ros.sim.physics import Physics
-from physreflect_ros.sim.tasks.base import COLORS, Action, ExpertNoise, Task, fmt, free_box, goto, hold, open_box
+from physreflect_ros.sim.tasks.base import (
+    COLORS,
+    Action,
+    ExpertNoise,
+    Task,
+    fmt,
+    free_box,
+    goto,
+    hold,
+    open_box,
+    set_down,
+)
 
 if TYPE_CHECKING:
     from physreflect_ros.sim.env import Env
 
 N_CLUTTER = 3
 KNOCK_DIST = 0.05  # m: a distractor moved further than this counts as knocked
+FLOOR = 0.008  # m, container floor thickness (open_box wall)
 
 
 class TableBusy(Task):
@@ -68,7 +80,7 @@ class TableBusy(Task):
         parts = [
             f'<body name="container" pos="{fmt(self.container)}">'
             + open_box(
-                "container", (self.cont_inner, self.cont_inner), 0.05, 0.008, 0.0, extra='rgba="0.35 0.35 0.4 1"'
+                "container", (self.cont_inner, self.cont_inner), 0.05, FLOOR, 0.0, extra='rgba="0.35 0.35 0.4 1"'
             )
             + "</body>"
         ]
@@ -128,7 +140,7 @@ class TableBusy(Task):
     def object_slots(self) -> list[tuple[np.ndarray, np.ndarray] | None]:
         """Target -> container centre; nearest clutter -> its start pose."""
         tgt = self.body_pos("target")
-        goal = self.container + np.array([0, 0, 0.008 + self.target_half[2]])
+        goal = self.container + np.array([0, 0, FLOOR + self.target_half[2]])
         slots: list[tuple[np.ndarray, np.ndarray] | None] = [(tgt, goal)]
         if self.clutter0:
             i = int(np.argmin([np.linalg.norm(p0 - tgt) for p0 in self.clutter0]))
@@ -159,8 +171,9 @@ class TableBusy(Task):
         yield from goto(env, lift, 1.0, tol=0.01, noise=noise)
         over = self.container + np.array([0, 0, 0.16])
         yield from goto(env, over, 1.0, tol=0.01, noise=noise)
-        low = self.container + np.array([0, 0, 0.02 + 2 * self.target_half[2]])
-        yield from goto(env, low, 1.0, tol=0.006, speed=0.025, noise=noise)
+        # rest the block on the container floor and let go there (set_down: not at a mid-air point)
+        floor = self.container + np.array([0.0, 0.0, FLOOR])
+        yield from set_down(env, tgt, float(self.target_half[2]), lambda: floor, noise=noise)
         yield from hold(env, 0.0, 4, noise=noise)
         yield from goto(env, self.container + np.array([0, 0, 0.2]), 0.0, tol=0.01, noise=noise)
         while True:
