@@ -8,10 +8,15 @@ phase1:
   lr: 0.001
   weight_decay: 0.0
   grad_clip: 1.0
-  epochs_joint: 20            # (a) policy + F + G on D_mix
+  epochs_joint: 40            # (a) policy + F + G on D_mix (the policy NLL was still falling at 20)
   epochs_refine: 10           # (b) F + G on D_hq
   epochs_align: 2             # (c) policy under lambda_feas * E[E_feas], F/G frozen
   align_lr: 0.0001            # (c) fine-tunes: at lr 1e-3 the 32-sample batches undid stage (a)'s fit
+  # (a) the policy leaves stage (a) with an exponential moving average of its weights (decay per
+  # step); F, G and tau_E are the same with or without it. Base on 150 dev episodes, previous data:
+  # 58.7% with it vs 50.0% without at 40 epochs, but 28.7% vs 42.0% at 20; policies from different
+  # data or random streams spread as much (19-59%), so this is one draw, not an established gain
+  policy_ema: 0.999
   lr_decay: none              # (a), (b) constant lr; "cosine" lowered the policy NLL (-2.78 vs -2.70 at stage a's end) but not closed-loop success
   align_steps_per_epoch: 100
   align_batch_size: 32
