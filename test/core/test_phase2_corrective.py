@@ -216,10 +216,16 @@ def test_correction_search_on_real_policy_failures() -> None:
     if not (models / "full" / "checkpoint.pt").is_file():
         pytest.skip("the committed models/full checkpoint is missing")
     ctrl = load_controller(models, ExecutionConfig(variant="no_reflection"))
-    recs: list[dict] = []
-    run_episode("drawer_cycle", 5, controller=ctrl, max_steps=12, sink=lambda _t, _ty, p, _s: recs.append(p))
-    flagged = [r for r in recs if r["discrepancy"]][:2]
-    assert flagged, "the policy episode produced no discrepancy"
+    # the first policy episode (of a few; which one depends on the committed checkpoint) with a
+    # flagged step gives the failures
+    flagged: list[dict] = []
+    for seed in range(5, 11):
+        recs: list[dict] = []
+        run_episode("drawer_cycle", seed, controller=ctrl, max_steps=30, sink=lambda _t, _ty, p, _s: recs.append(p))
+        flagged = [r for r in recs if r["discrepancy"]][:2]
+        if flagged:
+            break
+    assert flagged, "six policy episodes produced no discrepancy"
     cases = [FailureCase(i, r["s_t"], r["actions"][:7], r["delta"], r["instruction"], "drawer_cycle", r["sim_state"],
                          "none", "e0", r["s_next"]) for i, r in enumerate(flagged)]
     bundle = load_bundle(models, "full")
