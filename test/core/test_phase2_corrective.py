@@ -221,7 +221,8 @@ def test_correction_search_on_real_policy_failures() -> None:
     flagged: list[dict] = []
     for seed in range(5, 11):
         recs: list[dict] = []
-        run_episode("drawer_cycle", seed, controller=ctrl, max_steps=30, sink=lambda _t, _ty, p, _s: recs.append(p))
+        run_episode("drawer_cycle", seed, controller=ctrl, max_steps=30,
+                    sink=lambda _t, _ty, p, _s, out=recs: out.append(p))
         flagged = [r for r in recs if r["discrepancy"]][:2]
         if flagged:
             break
