@@ -91,14 +91,14 @@ class ReflectorNode(DecisionNode):
             store.pop(next(iter(store)))
 
     def _on_segment(self, msg: ActionSegment) -> None:
+        acts = np.asarray(msg.actions, dtype=np.float32)
         ident = (msg.episode_id, msg.step_id, msg.header.stamp.sec, msg.header.stamp.nanosec,
-                 msg.candidate_index, bytes(np.asarray(msg.actions, dtype=np.float32)))
+                 msg.candidate_index, acts.tobytes())
         if ident in self.seen_segments:
             return  # the same message through the other subscription
         self.seen_segments[ident] = None
         while len(self.seen_segments) > 4 * MAX_BUFFERED:
             self.seen_segments.popitem(last=False)
-        acts = np.asarray(msg.actions, dtype=np.float32)
         pred = np.asarray(msg.predicted_next_state, dtype=np.float32)
         key = (msg.episode_id, msg.step_id)
         why = ""
