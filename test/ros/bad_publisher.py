@@ -1,14 +1,17 @@
 """A separate OS process that publishes malformed messages into a running graph (test_graph.py).
 
 python bad_publisher.py EPISODE_ID DURATION_S
-Prints "ready" once discovery had time to match, then publishes the malformed set for DURATION_S
-seconds. Action commands aim at the step the graph is deciding right now (learned from
-physreflect/state), so they pass the episode/step checks and must be rejected for their content.
+Prints "ready" once discovery had time to match, then publishes the malformed set until its stdin
+is closed (the test closes it once the episode has ended, so the flood spans the whole episode
+however late it starts on a loaded machine) or DURATION_S seconds have passed. Action commands aim
+at the step the graph is deciding right now (learned from physreflect/state), so they pass the
+episode/step checks and must be rejected for their content.
 """
 
 from __future__ import annotations
 
 import sys
+import threading
 import time
 
 import rclpy
@@ -70,9 +73,11 @@ def main() -> int:
     while time.monotonic() < deadline:  # let discovery match the subscribers
         rclpy.spin_once(node, timeout_sec=0.05)
     print("ready", flush=True)
+    stop = threading.Event()
+    threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
     sent = 0
     deadline = time.monotonic() + duration
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and not stop.is_set():
         step = current["step"]
         # commands for the step being decided now: NaN, out of range, mis-sized
         now = [

@@ -207,15 +207,15 @@ def test_malformed_inputs_are_rejected_and_the_run_continues(tiny_models: Path, 
     seed = episode_seed(5, "drawer_cycle", 0)
     with _Graph(tiny_models, tmp_path, _domain(4)) as g:
         env = dict(ros_environ, ROS_DOMAIN_ID=str(g.domain))
-        bad = subprocess.Popen([sys.executable, str(HERE / "bad_publisher.py"), "1", "2.5"], env=env,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        bad = subprocess.Popen([sys.executable, str(HERE / "bad_publisher.py"), "1", "120"], env=env,
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert bad.stdout is not None
         assert bad.stdout.readline().strip() == "ready"
         _start(g.client, 1, seed, 120)  # malformed traffic arrives throughout the episode
-        _out, err = bad.communicate(timeout=60)
-        assert bad.returncode == 0, err
         g.client.spin_until(lambda: 1 in g.client.status and g.client.status[1].done, 120, "episode 1 to end",
                             g.launcher.poll)
+        _out, err = bad.communicate(input="", timeout=60)  # closing its stdin ends the flood
+        assert bad.returncode == 0, err
         assert all(n.alive for n in g.launcher.nodes), g.launcher.status()
         logs = {n: g.log(n) for n in ("arm_driver", "feasibility_scorer", "perception_state", "reflector")}
         end = time.monotonic() + 1.0
