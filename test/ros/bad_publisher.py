@@ -1,9 +1,9 @@
 """A separate OS process that publishes malformed messages into a running graph (test_graph.py).
 
 python bad_publisher.py EPISODE_ID DURATION_S
-Prints "ready" once discovery had time to match, then publishes the malformed set until its stdin
-is closed (the test closes it once the episode has ended, so the flood spans the whole episode
-however late it starts on a loaded machine) or DURATION_S seconds have passed. Action commands aim
+Prints "ready" once discovery had time to match, then publishes the malformed set for at least
+DURATION_S seconds and until its stdin is closed (the test closes it once the episode has ended, so
+the flood spans the whole episode however late it starts on a loaded machine; at most 120 s). Action commands aim
 at the step the graph is deciding right now (learned from physreflect/state), so they pass the
 episode/step checks and must be rejected for their content.
 """
@@ -69,15 +69,21 @@ def main() -> int:
     # an episode command for a task that does not exist
     bad.append(("cmd", EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=episode + 5000,
                                       task="no_such_task")))
+    def matched() -> bool:
+        # every subscriber the graph knows of on each topic has matched our publisher (a fixed wait
+        # was sometimes shorter than discovery, and the flood then missed a short episode)
+        return all(p.get_subscription_count() >= max(1, node.count_subscribers(p.topic_name))
+                   for p in pubs.values())
+
     deadline = time.monotonic() + 1.5
-    while time.monotonic() < deadline:  # let discovery match the subscribers
+    while time.monotonic() < deadline or (not matched() and time.monotonic() < deadline + 30.0):
         rclpy.spin_once(node, timeout_sec=0.05)
     print("ready", flush=True)
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
     sent = 0
-    deadline = time.monotonic() + duration
-    while time.monotonic() < deadline and not stop.is_set():
+    start = time.monotonic()
+    while (time.monotonic() - start < duration or not stop.is_set()) and time.monotonic() - start < 120.0:
         step = current["step"]
         # commands for the step being decided now: NaN, out of range, mis-sized
         now = [

@@ -207,7 +207,7 @@ def test_malformed_inputs_are_rejected_and_the_run_continues(tiny_models: Path, 
     seed = episode_seed(5, "drawer_cycle", 0)
     with _Graph(tiny_models, tmp_path, _domain(4)) as g:
         env = dict(ros_environ, ROS_DOMAIN_ID=str(g.domain))
-        bad = subprocess.Popen([sys.executable, str(HERE / "bad_publisher.py"), "1", "120"], env=env,
+        bad = subprocess.Popen([sys.executable, str(HERE / "bad_publisher.py"), "1", "2.5"], env=env,
                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert bad.stdout is not None
         assert bad.stdout.readline().strip() == "ready"
