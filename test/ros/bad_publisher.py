@@ -69,6 +69,7 @@ def main() -> int:
     # an episode command for a task that does not exist
     bad.append(("cmd", EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=episode + 5000,
                                       task="no_such_task")))
+
     def matched() -> bool:
         # every subscriber the graph knows of on each topic has matched our publisher (a fixed wait
         # was sometimes shorter than discovery, and the flood then missed a short episode)

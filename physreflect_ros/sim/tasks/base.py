@@ -326,9 +326,10 @@ def set_down(
 
     yield from goto(env, lambda: tcp_for(float(spot()[2]) + 0.03), 1.0, tol=0.008, speed=0.025, noise=noise)
     for _ in range(20):
-        if float(obj_pos()[2]) - half_z < float(spot()[2]) + 0.003:
+        floor = float(spot()[2])
+        if float(obj_pos()[2]) - half_z < floor + 0.003:
             break
-        yield move_action(env, tcp_for(float(spot()[2]) - 0.006), 1.0, speed=0.02, noise=noise)
+        yield move_action(env, tcp_for(floor - 0.006), 1.0, speed=0.02, noise=noise)
 
 
 def hold(
