@@ -16,6 +16,7 @@ import time
 
 import rclpy
 from physreflect_msgs.msg import AbstractState, ActionSegment, ArmObservation, CandidateSet, EpisodeCommand
+from rclpy.qos import DurabilityPolicy
 
 from physreflect_ros.nodes.common import RELIABLE_QOS, Topics
 
@@ -71,10 +72,15 @@ def main() -> int:
                                       task="no_such_task")))
 
     def matched() -> bool:
-        # every subscriber the graph knows of on each topic has matched our publisher (a fixed wait
-        # was sometimes shorter than discovery, and the flood then missed a short episode)
-        return all(p.get_subscription_count() >= max(1, node.count_subscribers(p.topic_name))
-                   for p in pubs.values())
+        # every subscriber the graph knows of on each topic that our (volatile) publishers can match
+        # has matched them (a fixed wait was sometimes shorter than discovery, and the flood then
+        # missed a short episode); transient-local subscriptions, like the reflector's second one on
+        # the step data, never match a volatile publisher
+        def compatible(topic: str) -> int:
+            return sum(i.qos_profile.durability == DurabilityPolicy.VOLATILE
+                       for i in node.get_subscriptions_info_by_topic(node.resolve_topic_name(topic)))
+
+        return all(p.get_subscription_count() >= max(1, compatible(p.topic_name)) for p in pubs.values())
 
     deadline = time.monotonic() + 1.5
     while time.monotonic() < deadline or (not matched() and time.monotonic() < deadline + 30.0):
