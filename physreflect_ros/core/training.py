@@ -297,6 +297,9 @@ class Phase1Config:
     # (PolicyConfig.fine_inputs): millimetre alignment errors the global normalization makes invisible
     policy_fine_fields: tuple[str, ...] = ()
     policy_fine_scale: float = 0.02
+    # the policy's gripper model (PolicyConfig.gripper_head): "bernoulli" (an open/closed event per
+    # step, the default) or "gaussian" (one more Gaussian dim, as before this field existed)
+    policy_gripper_head: str = "bernoulli"
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
     # per-dim divisor of the discrepancy before tau_delta's norms: "delta_std" (the training data's
@@ -353,6 +356,12 @@ class Phase1Config:
             raise ConfigError(msg)
         if not 0 <= self.policy_ema < 1:
             msg = f"Phase1Config.policy_ema must be in [0, 1), got {self.policy_ema}"
+            raise ConfigError(msg)
+        if self.policy_gripper_head not in ("bernoulli", "gaussian"):
+            msg = (
+                "Phase1Config.policy_gripper_head must be 'bernoulli' or 'gaussian', "
+                f"got {self.policy_gripper_head!r}"
+            )
             raise ConfigError(msg)
         if self.lr_decay not in ("none", "cosine"):
             msg = f"Phase1Config.lr_decay must be 'none' or 'cosine', got {self.lr_decay!r}"
@@ -523,10 +532,15 @@ def train_phase1(
         ignored_inputs=ignored,
         fine_inputs=fine,
         fine_scale=config.policy_fine_scale,
+        gripper_head=config.policy_gripper_head,
     )
+    # F and G draw their initial weights from seeds of their own, so a change to the policy's
+    # architecture (e.g. its gripper head) leaves the feasibility backbone's initialization as it is
     torch.manual_seed(config.seed)
     policy = BuiltinPolicy(pcfg, stats)
+    torch.manual_seed(config.seed + 1)
     fwd = ForwardModel(mcfg, stats)
+    torch.manual_seed(config.seed + 2)
     inv = InverseModel(mcfg, stats)
     w_a = torch.as_tensor(energy_weights(a_dim, config.energy_weights))
 

@@ -1,12 +1,23 @@
-"""Built-in small language-conditioned stochastic policy: a Gaussian mixture over whole segments.
+"""Built-in small language-conditioned stochastic policy: a mixture over whole segments.
 
 Architecture: hashed instruction embedding (policies.text) ++ normalized state -> MLP trunk ->
-M mixture logits, M means and M diagonal stds over the flattened normalized segment (H*A values,
-H fixed when the model is built). Training minimizes the segment NLL (L_policy).
+M mixture logits and, per component, a diagonal Gaussian over the flattened normalized motion of
+the segment and (gripper_head "bernoulli", the default) one open/closed Bernoulli logit per step
+for the gripper (the last action dim, 0 open .. 1 closed). H is fixed when the model is built.
+Training minimizes the segment NLL (L_policy): -log sum_m pi_m N_m(motion) Bern_m(gripper).
 
-Sampling at temperature T: mixture logits are divided by T (T<1 sharpens, T>1 flattens), and the
-component stds are multiplied by T; T=0 returns the mean of the most likely component for every
-candidate. Samples are de-normalized and clipped to the action bounds given at construction.
+Why the gripper is a Bernoulli: as one more Gaussian dim among H*A it was a small part of the
+segment likelihood, so the cloned policy learned the moment of letting go poorly (P(open) 0-3% at
+the expert's own release state on shelf_insert), and its sampled commands between 0 and 1 (0.75,
+0.85) loosened the squeeze on a held block, which then tilted in the grasp. A Bernoulli gives the
+release a classification loss of its own and commands that are exactly open or closed.
+gripper_head "gaussian" is the earlier head (every dim Gaussian); checkpoints saved before the
+field existed load as "gaussian".
+
+Sampling at temperature T: mixture logits are divided by T (T<1 sharpens, T>1 flattens), the
+component stds are multiplied by T, and gripper logits are divided by T; T=0 returns the mean of the
+most likely component for every candidate (gripper closed where its probability is > 0.5).
+Samples are de-normalized and clipped to the action bounds given at construction.
 
 Horizon requests: horizon <= H truncates the predicted segment (the first steps are the ones the
 model is most certain about). horizon > H extends it by `extend`:
@@ -21,6 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -37,6 +49,7 @@ from physreflect_ros.policies.text import HashedTextEncoder
 SegmentDynamics = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
+GRIPPER_HEADS = ("bernoulli", "gaussian")
 
 
 @dataclass
@@ -63,6 +76,9 @@ class PolicyConfig:
     # policy ignored it and missed its grasps; the squashed copy resolves millimetres near zero
     fine_inputs: tuple[int, ...] = ()
     fine_scale: float = 0.02  # m
+    # "bernoulli": the gripper (last action dim) is an open/closed event per step; "gaussian": one
+    # more Gaussian dim (the earlier head). See the module docstring for why.
+    gripper_head: str = "bernoulli"
 
     def __post_init__(self) -> None:
         self.hidden = tuple(int(h) for h in self.hidden)
@@ -74,6 +90,9 @@ class PolicyConfig:
                 raise PolicyConfigError(msg)
         if not self.fine_scale > 0:
             msg = f"PolicyConfig.fine_scale must be > 0, got {self.fine_scale}"
+            raise PolicyConfigError(msg)
+        if self.gripper_head not in GRIPPER_HEADS:
+            msg = f"PolicyConfig.gripper_head must be one of {GRIPPER_HEADS}, got {self.gripper_head!r}"
             raise PolicyConfigError(msg)
         self.action_low = tuple(float(x) for x in self.action_low)
         self.action_high = tuple(float(x) for x in self.action_high)
@@ -97,6 +116,17 @@ class PolicyConfig:
         if any(lo >= hi for lo, hi in zip(self.action_low, self.action_high, strict=True)):
             msg = f"action_low must be < action_high per dim, got {self.action_low} / {self.action_high}"
             raise PolicyConfigError(msg)
+        if self.gripper_head == "bernoulli" and (self.action_low[-1], self.action_high[-1]) != (0.0, 1.0):
+            msg = (
+                "PolicyConfig.gripper_head 'bernoulli' needs the last action dim to be the gripper in [0, 1], "
+                f"got bounds [{self.action_low[-1]}, {self.action_high[-1]}]"
+            )
+            raise PolicyConfigError(msg)
+
+    @property
+    def bernoulli_gripper(self) -> bool:
+        """True when the last action dim is modelled as an open/closed event."""
+        return self.gripper_head == "bernoulli"
 
     def to_dict(self) -> dict[str, object]:
         """Plain-data form (lists instead of tuples)."""
@@ -107,12 +137,23 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, object]) -> PolicyConfig:
-        """Inverse of to_dict."""
-        return cls(**dict(data))  # type: ignore[arg-type]
+        """Inverse of to_dict; a config saved before gripper_head existed is the Gaussian head it was trained as."""
+        d = dict(data)
+        d.setdefault("gripper_head", "gaussian")
+        return cls(**d)  # type: ignore[arg-type]
+
+
+class Mixture(NamedTuple):
+    """Per-row mixture parameters in normalized action units (see BuiltinPolicy.mixture)."""
+
+    log_pi: torch.Tensor  # (B,M) mixture log-weights
+    mean: torch.Tensor  # (B,M,H*Ac) Gaussian means over the continuous dims (Ac = A-1 with a Bernoulli gripper)
+    std: torch.Tensor  # (B,M,H*Ac)
+    grip_logit: torch.Tensor | None  # (B,M,H) logit of "closed" per step; None for the Gaussian head
 
 
 class BuiltinPolicy(nn.Module):
-    """Language-conditioned Gaussian-mixture segment policy; implements PolicyBackend."""
+    """Language-conditioned mixture segment policy (Gaussian motion, Bernoulli gripper); implements PolicyBackend."""
 
     s_mean: torch.Tensor
     s_std: torch.Tensor
@@ -140,11 +181,14 @@ class BuiltinPolicy(nn.Module):
         if stats is not None:
             self.set_normalization(stats)
         self.encoder = HashedTextEncoder(c.text_dim, c.n_buckets)
-        self._seg = c.horizon * c.action_dim
+        # action dims the Gaussians cover: all of them, or all but the gripper (last) with a Bernoulli
+        self._cont = list(range(c.action_dim - 1)) if c.bernoulli_gripper else list(range(c.action_dim))
+        self._seg = c.horizon * len(self._cont)
+        self._n_grip = c.horizon if c.bernoulli_gripper else 0
         self._fine = list(c.fine_inputs)
         n_in = c.state_dim + len(self._fine) + self.encoder.out_dim
         self.trunk = MLP(n_in, c.hidden[:-1] or c.hidden, c.hidden[-1])
-        self.head = nn.Linear(c.hidden[-1], c.n_components * (1 + 2 * self._seg))
+        self.head = nn.Linear(c.hidden[-1], c.n_components * (1 + 2 * self._seg + self._n_grip))
         with torch.no_grad():
             # small initial means/stds keep the first NLL steps stable; the logit rows keep their
             # default scale so the instruction can steer the mixture weights from the start
@@ -191,7 +235,12 @@ class BuiltinPolicy(nn.Module):
     def distribution(
         self, states: torch.Tensor, instructions: Sequence[str]
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Mixture log-weights (B,M), means (B,M,H*A) and stds (B,M,H*A) in normalized action units."""
+        """Mixture log-weights (B,M), means and stds (B,M,H*Ac) of the Gaussian dims, normalized units."""
+        mix = self.mixture(states, instructions)
+        return mix.log_pi, mix.mean, mix.std
+
+    def mixture(self, states: torch.Tensor, instructions: Sequence[str]) -> Mixture:
+        """All mixture parameters of a batch: weights, Gaussians and (Bernoulli head) gripper logits."""
         if states.dim() != 2 or states.shape[1] != self.config.state_dim or len(instructions) != states.shape[0]:
             msg = (
                 f"distribution expects states (B,{self.config.state_dim}) and B instructions, got "
@@ -205,9 +254,11 @@ class BuiltinPolicy(nn.Module):
         out = self.head(tF.silu(self.trunk(x)))
         m = self.config.n_components
         logits = out[:, :m]
-        rest = out[:, m:].view(-1, m, 2, self._seg)
-        std = tF.softplus(rest[:, :, 1] + 0.5) * 0.5 + self.config.min_std
-        return torch.log_softmax(logits, dim=-1), rest[:, :, 0], std
+        rest = out[:, m:].view(-1, m, 2 * self._seg + self._n_grip)
+        gauss = rest[:, :, : 2 * self._seg].view(-1, m, 2, self._seg)
+        std = tF.softplus(gauss[:, :, 1] + 0.5) * 0.5 + self.config.min_std
+        grip = rest[:, :, 2 * self._seg :] if self._n_grip else None
+        return Mixture(torch.log_softmax(logits, dim=-1), gauss[:, :, 0], std, grip)
 
     def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
         """Raw actions (...,A) -> normalized units."""
@@ -219,11 +270,16 @@ class BuiltinPolicy(nn.Module):
         if segments.dim() != 3 or segments.shape[1:] != (h, a):
             msg = f"segments must be (B,{h},{a}), got {tuple(segments.shape)}"
             raise PolicyInputError(msg)
-        log_pi, mean, std = self.distribution(states, instructions)
-        target = self.normalize_actions(segments).reshape(segments.shape[0], 1, -1)
-        z = (target - mean) / std
-        comp_ll = -0.5 * (z.square() + _LOG_2PI).sum(-1) - torch.log(std).sum(-1)
-        return -torch.logsumexp(log_pi + comp_ll, dim=-1)
+        mix = self.mixture(states, instructions)
+        b = segments.shape[0]
+        target = self.normalize_actions(segments)[..., self._cont].reshape(b, 1, -1)
+        z = (target - mix.mean) / mix.std
+        comp_ll = -0.5 * (z.square() + _LOG_2PI).sum(-1) - torch.log(mix.std).sum(-1)
+        if mix.grip_logit is not None:
+            # recorded commands are 0/1 (a soft label in between is a cross-entropy against it)
+            g = segments[..., -1].clamp(0.0, 1.0).unsqueeze(1).expand_as(mix.grip_logit)
+            comp_ll = comp_ll - tF.binary_cross_entropy_with_logits(mix.grip_logit, g, reduction="none").sum(-1)
+        return -torch.logsumexp(mix.log_pi + comp_ll, dim=-1)
 
     def rsample_components(
         self, states: torch.Tensor, instructions: Sequence[str], n: int, generator: torch.Generator | None = None
@@ -233,24 +289,32 @@ class BuiltinPolicy(nn.Module):
         E_{a~pi}[f(a)] = sum_m pi_m E_{a~N_m}[f(a)]: sampling every component and weighting by pi_m
         keeps the expectation differentiable in the weights as well as in means and stds.
         """
-        log_pi, mean, std = self.distribution(states, instructions)
-        b, m, seg = mean.shape
-        eps = torch.randn((b, m, n, seg), generator=generator, dtype=mean.dtype, device=mean.device)
-        a_n = mean.unsqueeze(2) + std.unsqueeze(2) * eps
-        raw = a_n.view(b, m, n, self.config.horizon, self.config.action_dim) * self.a_std + self.a_mean
-        return raw, log_pi
+        mix = self.mixture(states, instructions)
+        b, m, seg = mix.mean.shape
+        h = self.config.horizon
+        eps = torch.randn((b, m, n, seg), generator=generator, dtype=mix.mean.dtype, device=mix.mean.device)
+        a_n = mix.mean.unsqueeze(2) + mix.std.unsqueeze(2) * eps
+        cont = a_n.view(b, m, n, h, len(self._cont)) * self.a_std[self._cont] + self.a_mean[self._cont]
+        if mix.grip_logit is None:
+            return cont, mix.log_pi
+        # straight-through Bernoulli: the value is an exact 0/1 draw, the gradient that of its probability
+        p = torch.sigmoid(mix.grip_logit).unsqueeze(2).expand(b, m, n, h)
+        u = torch.rand((b, m, n, h), generator=generator, dtype=p.dtype, device=p.device)
+        g = (u < p).to(p.dtype) + (p - p.detach())  # (p - p) first: the value stays exactly 0 or 1
+        return torch.cat((cont, g.unsqueeze(-1)), dim=-1), mix.log_pi
 
     # ---------------------------------------------------------------- sampling
     @torch.no_grad()
     def _draw(self, states: np.ndarray, instruction: str, temperature: float, gen: np.random.Generator) -> np.ndarray:
         """One segment (K,H,A) per row of states (K,D), clipped to the bounds."""
         st = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32))
-        log_pi, mean, std = self.distribution(st, [instruction] * st.shape[0])
-        lp, mu, sd = log_pi.numpy(), mean.numpy(), std.numpy()
+        mix = self.mixture(st, [instruction] * st.shape[0])
+        lp, mu, sd = mix.log_pi.numpy(), mix.mean.numpy(), mix.std.numpy()
         k = st.shape[0]
+        rows = np.arange(k)
         if temperature == 0.0:
             comp = lp.argmax(axis=1)
-            a_n = mu[np.arange(k), comp]
+            a_n = mu[rows, comp]
         else:
             logits = lp / temperature
             logits -= logits.max(axis=1, keepdims=True)
@@ -258,12 +322,20 @@ class BuiltinPolicy(nn.Module):
             p /= p.sum(axis=1, keepdims=True)
             # inverse-CDF draw per row keeps everything driven by the caller's rng
             comp = (gen.random((k, 1)) > np.cumsum(p, axis=1)).sum(axis=1).clip(0, p.shape[1] - 1)
-            rows = np.arange(k)
             a_n = mu[rows, comp] + temperature * sd[rows, comp] * gen.standard_normal((k, mu.shape[2])).astype(
                 np.float32
             )
-        h, a = self.config.horizon, self.config.action_dim
-        raw = a_n.reshape(k, h, a) * self.a_std.numpy() + self.a_mean.numpy()
+        h = self.config.horizon
+        cont = a_n.reshape(k, h, len(self._cont)) * self.a_std.numpy()[self._cont] + self.a_mean.numpy()[self._cont]
+        if mix.grip_logit is None:
+            raw = cont
+        else:
+            logit = mix.grip_logit.numpy()[rows, comp]  # (K,H)
+            if temperature == 0.0:
+                closed = logit > 0.0
+            else:
+                closed = gen.random(logit.shape) < 1.0 / (1.0 + np.exp(-np.clip(logit / temperature, -60, 60)))
+            raw = np.concatenate((cont, closed.astype(np.float32)[..., None]), axis=-1)
         return np.clip(raw, self._low, self._high).astype(np.float32)
 
     def sample(

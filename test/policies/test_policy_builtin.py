@@ -172,3 +172,78 @@ def test_fine_inputs_resolve_small_relative_errors() -> None:
         PolicyConfig(4, fine_inputs=(4,))
     with pytest.raises(PolicyConfigError):
         PolicyConfig(4, fine_inputs=(1,), fine_scale=0.0)
+
+
+def _release_data(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """States (n,2) and segments (n,H,7): close while s[0] > 0, open from the step where it is <= 0.
+
+    Like a release: the gripper decision flips at one point of the state while the motion stays the
+    same, so only a head that resolves the gripper on its own gets the moment right.
+    """
+    s = np.stack([rng.uniform(-1, 1, n), rng.normal(size=n)], axis=1).astype(np.float32)
+    seg = np.zeros((n, H, 7), dtype=np.float32)
+    seg[:, :, :6] = rng.normal(0.0, 0.05, size=(n, H, 6))
+    # step h of the segment sees the state moved by -0.1 * h: the label opens once that is <= 0
+    x_h = s[:, :1] - 0.1 * np.arange(H)[None]
+    seg[:, :, 6] = (x_h > 0).astype(np.float32)
+    return s, seg
+
+
+def _fit(cfg: PolicyConfig, steps: int = 400) -> BuiltinPolicy:
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    s, seg = _release_data(4000, rng)
+    stats = NormStats.fit(np.vstack([s, s]), seg.reshape(-1, 7)[: 2 * len(s)], np.vstack([s, s]))
+    pol = BuiltinPolicy(cfg, stats)
+    opt = torch.optim.Adam(pol.parameters(), lr=3e-3)
+    for _ in range(steps):
+        rows = rng.integers(0, len(s), 256)
+        loss = pol.nll(torch.from_numpy(s[rows]), ["release"] * 256, torch.from_numpy(seg[rows])).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return pol
+
+
+def test_bernoulli_gripper_is_an_exact_open_or_closed_command_learned_per_state() -> None:
+    torch.set_num_threads(1)
+    cfg = PolicyConfig(2, horizon=H, n_components=2, hidden=(64, 64), text_dim=8)
+    assert cfg.gripper_head == "bernoulli"
+    pol = _fit(cfg)
+    rng = np.random.default_rng(1)
+    closed_side = pol.sample(np.array([0.5, 0.0]), "release", k=400, horizon=H, rng=rng)
+    open_side = pol.sample(np.array([-0.5, 0.0]), "release", k=400, horizon=H, rng=rng)
+    g = np.concatenate([closed_side[:, :, 6], open_side[:, :, 6]])
+    assert set(np.unique(g)) <= {0.0, 1.0}  # never a half-closed squeeze
+    assert closed_side[:, 0, 6].mean() > 0.95 and open_side[:, 0, 6].mean() < 0.05
+    # the step where the label flips inside the segment: state 0.15 -> closed at h = 0, 1, open from h = 2
+    mid = pol.sample(np.array([0.15, 0.0]), "release", k=400, horizon=H, rng=rng)[:, :, 6].mean(0)
+    assert mid[0] > 0.9 and mid[1] > 0.8 and mid[2] < 0.2 and mid[3] < 0.1
+    # T = 0 thresholds the most likely component's probability at 0.5
+    greedy = pol.sample(np.array([-0.5, 0.0]), "release", k=3, horizon=H, temperature=0.0)
+    assert np.all(greedy[:, :, 6] == 0.0)
+    # reparameterized samples (stage c): exact 0/1 values that carry a gradient to the gripper logits
+    raw, log_pi = pol.rsample_components(torch.tensor([[0.15, 0.0]]), ["release"], 3)
+    assert raw.shape == (1, 2, 3, H, 7) and log_pi.shape == (1, 2)
+    assert set(torch.unique(raw[..., 6].detach()).tolist()) <= {0.0, 1.0}
+    raw[..., 6].sum().backward()
+    assert pol.head.weight.grad is not None and pol.head.weight.grad.abs().sum() > 0
+
+
+def test_gaussian_gripper_head_and_older_configs() -> None:
+    old = PolicyConfig(2, horizon=H, n_components=2, hidden=(16,), text_dim=8).to_dict()
+    del old["gripper_head"]  # saved before the field existed: those policies were trained Gaussian
+    cfg = PolicyConfig.from_dict(old)
+    assert cfg.gripper_head == "gaussian" and not cfg.bernoulli_gripper
+    pol = BuiltinPolicy(cfg)
+    assert pol.head.out_features == 2 * (1 + 2 * H * 7)
+    assert BuiltinPolicy(PolicyConfig(2, horizon=H, n_components=2, hidden=(16,), text_dim=8)).head.out_features == (
+        2 * (1 + 2 * H * 6 + H)
+    )
+    out = pol.sample(np.zeros(2), "x", k=50, horizon=H, rng=np.random.default_rng(0))
+    assert out.shape == (50, H, 7) and out[:, :, 6].min() >= 0.0 and out[:, :, 6].max() <= 1.0
+    with pytest.raises(PolicyConfigError, match="gripper_head"):
+        PolicyConfig(2, gripper_head="beta")
+    with pytest.raises(PolicyConfigError, match="gripper in \\[0, 1\\]"):
+        PolicyConfig(2, action_low=(-1.0,) * 7)
+    assert PolicyConfig(2, action_low=(-1.0,) * 7, gripper_head="gaussian").action_low[6] == -1.0
