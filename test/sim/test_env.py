@@ -250,34 +250,3 @@ def test_expert_lets_go_only_once_the_object_rests_on_the_floor(task: str, body:
                 break
         else:
             pytest.fail(f"{task} seed {seed}: the expert never made release {release}")
-
-
-def test_part_assembly_expert_descends_at_a_speed_that_follows_the_alignment() -> None:
-    """No hover height where it waits for a 1.5 mm alignment and then drops (the cloned policy hovered
-    there): near the mouth the descent slows with the peg's axis error and stops at 2.6 mm."""
-    from physreflect_ros.sim.tasks.base import move_action
-    from physreflect_ros.sim.tasks.part_assembly import MOUTH_FUNNEL, SOCKET_H
-
-    env = make_env("part_assembly", 0)
-    env.reset()
-    p = env.physics.tcp_pos()
-    below = p + np.array([0.0, 0.0, -0.05])
-    dz = [move_action(env, below + np.array([e, 0.0, 0.0]), 1.0, speed=0.012, funnel=MOUTH_FUNNEL)[2]
-          for e in (0.0, 0.0006, 0.0016, 0.0026, 0.004)]
-    assert dz[0] < -0.011 and dz[1] < -0.011  # full speed while aligned
-    assert dz[1] < dz[2] < 0.0 and dz[3] == pytest.approx(0.0, abs=1e-9) and dz[4] == pytest.approx(0.0, abs=1e-9)
-    # the default funnel still descends at 4 mm of error (far from a mouth)
-    assert move_action(env, below + np.array([0.004, 0.0, 0.0]), 1.0, speed=0.012)[2] < -0.011
-    # over an episode the expert's vertical steps never reverse near the socket until it has let go
-    expert = make_expert("part_assembly")
-    t = env.task
-    for _ in range(env.max_steps):
-        a = expert.act(env)
-        if a[6] < 0.5 and env.completed >= 2:
-            break
-        over_socket = t.misalignment() < 0.01  # not the lift from the table
-        if over_socket and t.body_pos("peg")[2] - t.peg_half[2] < SOCKET_H + 0.012:
-            assert a[2] <= 1e-6, f"the expert moved up ({a[2]:+.4f} m) while inserting"
-        if env.step(a).done:
-            break
-    assert env.completed >= 4

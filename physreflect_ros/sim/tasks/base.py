@@ -262,31 +262,19 @@ FUNNEL_WIDTH = 0.02  # m: at FUNNEL_START + FUNNEL_WIDTH lateral error it does n
 
 
 def move_action(
-    env: Env,
-    target: Vec,
-    grip: float,
-    *,
-    yaw: float = 0.0,
-    speed: float = 0.035,
-    noise: ExpertNoise | None = None,
-    funnel: tuple[float, float] = (FUNNEL_START, FUNNEL_WIDTH),
+    env: Env, target: Vec, grip: float, *, yaw: float = 0.0, speed: float = 0.035, noise: ExpertNoise | None = None
 ) -> Action:
-    """Action stepping the tcp toward target (m) with top-down orientation at yaw (rad).
-
-    funnel = (start, width) m: the descent slows from full speed at `start` of lateral error to
-    none at `start + width` (tighter values for a mouth that needs millimetre alignment).
-    """
+    """Action stepping the tcp toward target (m) with top-down orientation at yaw (rad)."""
     p = env.physics.tcp_pos()
     rot = env.physics.tcp_mat()
     tgt = np.asarray(target, dtype=np.float64) + (noise.bias if noise is not None else 0.0)
     d = tgt - p
     lateral = float(np.linalg.norm(d[:2]))
-    f_start, f_width = funnel
-    if d[2] < 0.0 and lateral > f_start:
+    if d[2] < 0.0 and lateral > FUNNEL_START:
         # descend only as fast as the tcp lines up laterally (a funnel): from any state a little off
         # the path the expert's action corrects first, so a cloned policy that starts a descent too
         # early still lands on its target instead of pushing the object aside
-        d[2] *= max(0.0, 1.0 - (lateral - f_start) / f_width)
+        d[2] *= max(0.0, 1.0 - (lateral - FUNNEL_START) / FUNNEL_WIDTH)
     n = float(np.linalg.norm(d))
     if n > speed:
         d *= speed / n

@@ -10,8 +10,6 @@ import numpy as np
 from physreflect_ros.sim.physics import Physics
 from physreflect_ros.sim.tasks.base import (
     COLORS,
-    FUNNEL_START,
-    FUNNEL_WIDTH,
     Action,
     ExpertNoise,
     Task,
@@ -31,9 +29,6 @@ SEAT_TOP = 0.03  # m, height of the seat surface before pressing
 PRESS_TRAVEL = 0.015  # m, seat travel of a full press-fit
 SEATED = 0.013  # m of seat travel that counts as fully pressed
 MAX_FORCE = 150.0  # N, peg-seat contact force above which the part counts as damaged
-# descent funnel within 12 mm above the socket mouth: full speed under 0.6 mm of peg-axis error,
-# none from 2.6 mm (the hole's clearance is 1.0-1.8 mm per side)
-MOUTH_FUNNEL = (0.0006, 0.002)
 
 
 class PartAssembly(Task):
@@ -73,14 +68,9 @@ class PartAssembly(Task):
             box("sock_yn", (0, -h - t / 2, SOCKET_H / 2), (h, t / 2, SOCKET_H / 2), extra=col),
         ]
         seat = (
-            # gravcomp and a stiff friction constraint: with MuJoCo's default (soft) friction the seat
-            # crept down under its own weight (0.4 mm per control step, fully sunk before the peg
-            # arrived) and later yielded at 2.5 N, so press_fit was met without a press and the
-            # expert let go of the peg in mid-socket. Now it holds until about press_force.
-            f'<body name="seat" pos="0 0 {SEAT_TOP - 0.005}" gravcomp="1">'
+            f'<body name="seat" pos="0 0 {SEAT_TOP - 0.005}">'
             f'<joint name="seat_slide" type="slide" axis="0 0 1" range="{-PRESS_TRAVEL} 0" damping="30" '
-            f'frictionloss="{self.press_force:.3f}" armature="0.05" '
-            'solimpfriction="0.99 0.999 0.001" solreffriction="0.004 1"/>'
+            f'frictionloss="{self.press_force:.3f}" armature="0.05"/>'
             + box("seat_plate", (0, 0, 0), (h - 0.0005, h - 0.0005, 0.005), extra='rgba="0.8 0.6 0.1 1" density="2000"')
             + "</body>"
         )
@@ -187,21 +177,13 @@ class PartAssembly(Task):
             return np.array([self.base[0], self.base[1], bottom + self.peg_half[2]]) - off
 
         yield from goto(env, lambda: aligned_tcp(SOCKET_H + 0.07), 1.0, tol=0.01, noise=noise)
-        # one descent to the seat whose speed follows the peg's alignment (a tight funnel near the
-        # mouth), not a stop at a hover height until within 1.5 mm and then a drop: a cloned policy
-        # hovered at that height, correcting by a millimetre or two, and never started the descent
-        for _ in range(40):
+        yield from goto(
+            env, lambda: aligned_tcp(SOCKET_H + 0.015), 1.0, tol=0.0015, speed=0.02, max_steps=20, noise=noise
+        )
+        for _ in range(10):
             if self._bottom() < SEAT_TOP + 0.002:
                 break
-            near_mouth = self._bottom() < SOCKET_H + 0.012
-            yield move_action(
-                env,
-                aligned_tcp(SEAT_TOP - 0.003),
-                1.0,
-                speed=0.012 if near_mouth else 0.02,
-                funnel=MOUTH_FUNNEL if near_mouth else (FUNNEL_START, FUNNEL_WIDTH),
-                noise=noise,
-            )
+            yield move_action(env, aligned_tcp(SEAT_TOP - 0.003), 1.0, speed=0.012, noise=noise)
         # controlled press: command a growing downward offset (the servo turns it into force) until seated
         for i in range(25):
             if self.press_depth() >= PRESS_TRAVEL - 0.001:
