@@ -148,3 +148,21 @@ def test_candidate_set_and_eval_compare(
     assert main(["train", "eval", "--model", str(trained / "full"), "--candidates", str(tmp_path / "one.npz")]) == 1
     with pytest.raises(SystemExit):
         main(["train", "eval", "--model", str(trained / "full"), "--compare", str(trained / "ct"), "--bootstrap", "0"])
+
+
+def test_phase1_set_overrides_a_config_key_and_names_bad_ones(
+    trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root = trained.parent
+    args = ["train", "phase1", "--mix", str(root / "mix"), "--hq", str(root / "hq"), "--config", str(root / "tiny.yaml"),
+            "--threads", "1", "--no-progress", "--no-eval-set"]
+    out = tmp_path / "bern"
+    assert main([*args, "--out", str(out), "--set", "policy_gripper_head=bernoulli", "--set", "epochs_refine=0"]) == 0
+    b = load_checkpoint(out / "checkpoint.pt", STATE_SPEC)
+    assert b.policy_config.gripper_head == "bernoulli" and b.config["epochs_refine"] == 0
+    assert b.config["epochs_joint"] == 1  # the --config file still applies
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / "x"), "--set", "epochs_joint"]) != 0
+    assert "--set expects KEY=VALUE, got 'epochs_joint'" in capsys.readouterr().err
+    assert main([*args, "--out", str(tmp_path / "y"), "--set", "no_such_key=1"]) != 0
+    assert "unknown Phase1Config keys ['no_such_key']" in capsys.readouterr().err

@@ -55,6 +55,9 @@ def register(subparsers: Any) -> None:
     ph.add_argument("--state-spec", type=Path, default=None, help="StateSpec JSON if the dataset does not carry one")
     ph.add_argument("--ct", action="store_true", help="train the -CT ablation (lambda_cyc = 0)")
     ph.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    ph.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override one Phase1Config key (VALUE read as YAML), e.g. --set policy_gripper_head=bernoulli;"
+                         " repeatable, applied after --config and before --ct/--seed")
     ph.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     ph.add_argument("--no-eval-set", action="store_true", help="do not build OUT/eval_set.npz")
     ph.add_argument("--no-progress", action="store_true", help="disable progress bars")
@@ -180,7 +183,7 @@ def _phase1(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         cfg = Phase1Config.from_yaml(args.config) if args.config else Phase1Config()
-        over: dict[str, Any] = {}
+        over: dict[str, Any] = parse_overrides(args.overrides)
         if args.ct:
             over["lambda_cyc"] = 0.0
         if args.seed is not None:
@@ -345,6 +348,26 @@ def _candidate_set(args: argparse.Namespace) -> int:
     print(f"{cs.meta['candidates']} candidates at {cs.meta['states']} held-out states, "
           f"{cs.meta['infeasible']} infeasible -> {args.out}")
     return 0
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """KEY=VALUE strings -> {KEY: YAML value}; ConfigError naming the item that has no '='."""
+    import yaml
+
+    from physreflect_ros.core.errors import ConfigError
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            msg = f"--set expects KEY=VALUE, got {item!r}"
+            raise ConfigError(msg)
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            msg = f"--set {key.strip()}: value {value!r} is not valid YAML ({exc})"
+            raise ConfigError(msg) from None
+    return out
 
 
 def _rollout(args: argparse.Namespace) -> int:

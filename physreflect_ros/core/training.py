@@ -297,9 +297,10 @@ class Phase1Config:
     # (PolicyConfig.fine_inputs): millimetre alignment errors the global normalization makes invisible
     policy_fine_fields: tuple[str, ...] = ()
     policy_fine_scale: float = 0.02
-    # the policy's gripper model (PolicyConfig.gripper_head): "bernoulli" (an open/closed event per
-    # step, the default) or "gaussian" (one more Gaussian dim, as before this field existed)
-    policy_gripper_head: str = "bernoulli"
+    # the policy's gripper model (PolicyConfig.gripper_head): "gaussian" (one more Gaussian dim, the
+    # default and the committed checkpoints) or "bernoulli" (an open/closed event per step; measured
+    # and not adopted, models/README.md)
+    policy_gripper_head: str = "gaussian"
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
     # per-dim divisor of the discrepancy before tau_delta's norms: "delta_std" (the training data's
@@ -534,13 +535,11 @@ def train_phase1(
         fine_scale=config.policy_fine_scale,
         gripper_head=config.policy_gripper_head,
     )
-    # F and G draw their initial weights from seeds of their own, so a change to the policy's
-    # architecture (e.g. its gripper head) leaves the feasibility backbone's initialization as it is
+    # one seed for all three (the committed checkpoints were trained so): a policy with another
+    # head size therefore also starts F and G from other initial weights
     torch.manual_seed(config.seed)
     policy = BuiltinPolicy(pcfg, stats)
-    torch.manual_seed(config.seed + 1)
     fwd = ForwardModel(mcfg, stats)
-    torch.manual_seed(config.seed + 2)
     inv = InverseModel(mcfg, stats)
     w_a = torch.as_tensor(energy_weights(a_dim, config.energy_weights))
 

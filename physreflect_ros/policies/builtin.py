@@ -1,18 +1,20 @@
 """Built-in small language-conditioned stochastic policy: a mixture over whole segments.
 
 Architecture: hashed instruction embedding (policies.text) ++ normalized state -> MLP trunk ->
-M mixture logits and, per component, a diagonal Gaussian over the flattened normalized motion of
-the segment and (gripper_head "bernoulli", the default) one open/closed Bernoulli logit per step
-for the gripper (the last action dim, 0 open .. 1 closed). H is fixed when the model is built.
-Training minimizes the segment NLL (L_policy): -log sum_m pi_m N_m(motion) Bern_m(gripper).
+M mixture logits and, per component, a diagonal Gaussian over the flattened normalized segment.
+The gripper (the last action dim, 0 open .. 1 closed) is either one more Gaussian dim
+(gripper_head "gaussian", the default) or an open/closed Bernoulli logit per step and component
+("bernoulli"). H is fixed when the model is built. Training minimizes the segment NLL (L_policy):
+-log sum_m pi_m N_m(motion [, gripper]) [Bern_m(gripper)].
 
-Why the gripper is a Bernoulli: as one more Gaussian dim among H*A it was a small part of the
-segment likelihood, so the cloned policy learned the moment of letting go poorly (P(open) 0-3% at
-the expert's own release state on shelf_insert), and its sampled commands between 0 and 1 (0.75,
-0.85) loosened the squeeze on a held block, which then tilted in the grasp. A Bernoulli gives the
-release a classification loss of its own and commands that are exactly open or closed.
-gripper_head "gaussian" is the earlier head (every dim Gaussian); checkpoints saved before the
-field existed load as "gaussian".
+What the Bernoulli head does here (models/README.md, "Tried and not adopted"): as a Gaussian dim
+the gripper is a small part of the segment likelihood, so the cloned policy learned the moment of
+letting go poorly (P(open) 0-3% at the expert's own release states on shelf_insert), and its
+commands between 0 and 1 loosen the squeeze on a held block. The Bernoulli head fixes both and
+raised base success (62.4% vs 57.6%, shelf_insert 34% vs 24%), but its exactly-0/1 still
+candidates are the most expert-like segments there are, so argmin-E_feas selection picked them and
+the arm stalled (-R 7.6% vs 39.4%, full 14.2% vs 51.6%). Checkpoints saved before the field
+existed load as "gaussian".
 
 Sampling at temperature T: mixture logits are divided by T (T<1 sharpens, T>1 flattens), the
 component stds are multiplied by T, and gripper logits are divided by T; T=0 returns the mean of the
@@ -76,9 +78,9 @@ class PolicyConfig:
     # policy ignored it and missed its grasps; the squashed copy resolves millimetres near zero
     fine_inputs: tuple[int, ...] = ()
     fine_scale: float = 0.02  # m
-    # "bernoulli": the gripper (last action dim) is an open/closed event per step; "gaussian": one
-    # more Gaussian dim (the earlier head). See the module docstring for why.
-    gripper_head: str = "bernoulli"
+    # "gaussian": the gripper (last action dim) is one more Gaussian dim; "bernoulli": an open/closed
+    # event per step. See the module docstring for what each does to this testbed.
+    gripper_head: str = "gaussian"
 
     def __post_init__(self) -> None:
         self.hidden = tuple(int(h) for h in self.hidden)

@@ -207,8 +207,8 @@ def _fit(cfg: PolicyConfig, steps: int = 400) -> BuiltinPolicy:
 
 def test_bernoulli_gripper_is_an_exact_open_or_closed_command_learned_per_state() -> None:
     torch.set_num_threads(1)
-    cfg = PolicyConfig(2, horizon=H, n_components=2, hidden=(64, 64), text_dim=8)
-    assert cfg.gripper_head == "bernoulli"
+    cfg = PolicyConfig(2, horizon=H, n_components=2, hidden=(64, 64), text_dim=8, gripper_head="bernoulli")
+    assert cfg.bernoulli_gripper
     pol = _fit(cfg)
     rng = np.random.default_rng(1)
     closed_side = pol.sample(np.array([0.5, 0.0]), "release", k=400, horizon=H, rng=rng)
@@ -231,19 +231,19 @@ def test_bernoulli_gripper_is_an_exact_open_or_closed_command_learned_per_state(
 
 
 def test_gaussian_gripper_head_and_older_configs() -> None:
-    old = PolicyConfig(2, horizon=H, n_components=2, hidden=(16,), text_dim=8).to_dict()
+    assert PolicyConfig(2).gripper_head == "gaussian"  # the default, as the committed checkpoints
+    old = PolicyConfig(2, horizon=H, n_components=2, hidden=(16,), text_dim=8, gripper_head="bernoulli").to_dict()
     del old["gripper_head"]  # saved before the field existed: those policies were trained Gaussian
     cfg = PolicyConfig.from_dict(old)
     assert cfg.gripper_head == "gaussian" and not cfg.bernoulli_gripper
     pol = BuiltinPolicy(cfg)
     assert pol.head.out_features == 2 * (1 + 2 * H * 7)
-    assert BuiltinPolicy(PolicyConfig(2, horizon=H, n_components=2, hidden=(16,), text_dim=8)).head.out_features == (
-        2 * (1 + 2 * H * 6 + H)
-    )
+    bern = PolicyConfig(2, horizon=H, n_components=2, hidden=(16,), text_dim=8, gripper_head="bernoulli")
+    assert BuiltinPolicy(bern).head.out_features == 2 * (1 + 2 * H * 6 + H)
     out = pol.sample(np.zeros(2), "x", k=50, horizon=H, rng=np.random.default_rng(0))
     assert out.shape == (50, H, 7) and out[:, :, 6].min() >= 0.0 and out[:, :, 6].max() <= 1.0
     with pytest.raises(PolicyConfigError, match="gripper_head"):
         PolicyConfig(2, gripper_head="beta")
     with pytest.raises(PolicyConfigError, match="gripper in \\[0, 1\\]"):
-        PolicyConfig(2, action_low=(-1.0,) * 7)
-    assert PolicyConfig(2, action_low=(-1.0,) * 7, gripper_head="gaussian").action_low[6] == -1.0
+        PolicyConfig(2, action_low=(-1.0,) * 7, gripper_head="bernoulli")
+    assert PolicyConfig(2, action_low=(-1.0,) * 7).action_low[6] == -1.0

@@ -67,6 +67,11 @@ class PartAssembly(Task):
             box("sock_yp", (0, h + t / 2, SOCKET_H / 2), (h, t / 2, SOCKET_H / 2), extra=col),
             box("sock_yn", (0, -h - t / 2, SOCKET_H / 2), (h, t / 2, SOCKET_H / 2), extra=col),
         ]
+        # Known limitation: MuJoCo's default (soft) friction constraint lets the seat creep down
+        # under its own weight (about 0.4 mm per control step), so it is fully sunk before the peg
+        # arrives and press_fit holds without a press. Holding it (gravcomp, solimpfriction
+        # "0.99 0.999 0.001", solreffriction "0.004 1") made the cloned policy worse; see
+        # models/README.md ("Tried and not adopted"), commit 1f90123.
         seat = (
             f'<body name="seat" pos="0 0 {SEAT_TOP - 0.005}">'
             f'<joint name="seat_slide" type="slide" axis="0 0 1" range="{-PRESS_TRAVEL} 0" damping="30" '
