@@ -42,9 +42,10 @@ phase1:
   policy_fine_fields: [obj0.rel_ee.x, obj0.rel_ee.y, obj0.rel_ee.z, obj0.rel_goal.x, obj0.rel_goal.y, obj0.rel_goal.z,
                        obj1.rel_ee.x, obj1.rel_ee.y, obj1.rel_ee.z, obj1.rel_goal.x, obj1.rel_goal.y, obj1.rel_goal.z]
   policy_fine_scale: 0.02
-  # gaussian: the gripper is one more Gaussian dim of the segment. bernoulli (an open/closed event per
-  # step) raised base success (62.4% vs 57.6% in results/main_bernoulli) but made argmin-E_feas
-  # selection pick still segments (-R 7.6%, full 14.2%); models/README.md, "Tried and not adopted"
+  # gaussian: the gripper is one more Gaussian dim of the segment. bernoulli (an open/closed event
+  # per step) raised base success (62.4% vs 57.6% in results/main_bernoulli) but made argmin-E_feas
+  # selection pick segments that start with a still step (-R 7.6%, full 14.2%); models/README.md,
+  # "Tried and not adopted"
   policy_gripper_head: gaussian
   tau_e_quantile: 0.95        # tau_E = 95% quantile of held-out executed expert segment energies
   tau_delta_quantile: 0.95    # tau_delta = 95% quantile of held-out one-step discrepancy norms

@@ -154,8 +154,8 @@ def test_phase1_set_overrides_a_config_key_and_names_bad_ones(
     trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     root = trained.parent
-    args = ["train", "phase1", "--mix", str(root / "mix"), "--hq", str(root / "hq"), "--config", str(root / "tiny.yaml"),
-            "--threads", "1", "--no-progress", "--no-eval-set"]
+    args = ["train", "phase1", "--mix", str(root / "mix"), "--hq", str(root / "hq"),
+            "--config", str(root / "tiny.yaml"), "--threads", "1", "--no-progress", "--no-eval-set"]
     out = tmp_path / "bern"
     assert main([*args, "--out", str(out), "--set", "policy_gripper_head=bernoulli", "--set", "epochs_refine=0"]) == 0
     b = load_checkpoint(out / "checkpoint.pt", STATE_SPEC)

@@ -11,9 +11,10 @@ What the Bernoulli head does here (models/README.md, "Tried and not adopted"): a
 the gripper is a small part of the segment likelihood, so the cloned policy learned the moment of
 letting go poorly (P(open) 0-3% at the expert's own release states on shelf_insert), and its
 commands between 0 and 1 loosen the squeeze on a held block. The Bernoulli head fixes both and
-raised base success (62.4% vs 57.6%, shelf_insert 34% vs 24%), but its exactly-0/1 still
-candidates are the most expert-like segments there are, so argmin-E_feas selection picked them and
-the arm stalled (-R 7.6% vs 39.4%, full 14.2% vs 51.6%). Checkpoints saved before the field
+raised base success (62.4% vs 57.6%, shelf_insert 34% vs 24%), but it learned the expert's
+still hold while the gripper closes so sharply that argmin-E_feas selection kept picking segments
+that start with that still step, and the arm stalled after its grasps (-R 7.6% vs 39.4%, full
+14.2% vs 51.6%). Checkpoints saved before the field
 existed load as "gaussian".
 
 Sampling at temperature T: mixture logits are divided by T (T<1 sharpens, T>1 flattens), the
