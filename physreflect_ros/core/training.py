@@ -358,11 +358,10 @@ class Phase1Config:
         if not 0 <= self.policy_ema < 1:
             msg = f"Phase1Config.policy_ema must be in [0, 1), got {self.policy_ema}"
             raise ConfigError(msg)
-        if self.policy_gripper_head not in ("bernoulli", "gaussian"):
-            msg = (
-                "Phase1Config.policy_gripper_head must be 'bernoulli' or 'gaussian', "
-                f"got {self.policy_gripper_head!r}"
-            )
+        from physreflect_ros.policies.builtin import GRIPPER_HEADS  # lazy, as in train_phase1
+
+        if self.policy_gripper_head not in GRIPPER_HEADS:
+            msg = f"Phase1Config.policy_gripper_head must be one of {GRIPPER_HEADS}, got {self.policy_gripper_head!r}"
             raise ConfigError(msg)
         if self.lr_decay not in ("none", "cosine"):
             msg = f"Phase1Config.lr_decay must be 'none' or 'cosine', got {self.lr_decay!r}"

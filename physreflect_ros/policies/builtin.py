@@ -14,8 +14,7 @@ commands between 0 and 1 loosen the squeeze on a held block. The Bernoulli head 
 raised base success (62.4% vs 57.6%, shelf_insert 34% vs 24%), but it learned the expert's
 still hold while the gripper closes so sharply that argmin-E_feas selection kept picking segments
 that start with that still step, and the arm stalled after its grasps (-R 7.6% vs 39.4%, full
-14.2% vs 51.6%). Checkpoints saved before the field
-existed load as "gaussian".
+14.2% vs 51.6%). Checkpoints saved before the field existed load as "gaussian".
 
 Sampling at temperature T: mixture logits are divided by T (T<1 sharpens, T>1 flattens), the
 component stds are multiplied by T, and gripper logits are divided by T; T=0 returns the mean of the
@@ -156,7 +155,7 @@ class Mixture(NamedTuple):
 
 
 class BuiltinPolicy(nn.Module):
-    """Language-conditioned mixture segment policy (Gaussian motion, Bernoulli gripper); implements PolicyBackend."""
+    """Language-conditioned mixture segment policy (optionally a Bernoulli gripper); implements PolicyBackend."""
 
     s_mean: torch.Tensor
     s_std: torch.Tensor
