@@ -193,7 +193,7 @@ def _fit(cfg: PolicyConfig, steps: int = 400) -> BuiltinPolicy:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     s, seg = _release_data(4000, rng)
-    stats = NormStats.fit(np.vstack([s, s]), seg.reshape(-1, 7)[: 2 * len(s)], np.vstack([s, s]))
+    stats = NormStats.fit(s, seg[:, 0], s)  # one transition per sample: state, first action, (unused) next state
     pol = BuiltinPolicy(cfg, stats)
     opt = torch.optim.Adam(pol.parameters(), lr=3e-3)
     for _ in range(steps):
