@@ -122,6 +122,45 @@ class TransitionDataset:
             ok &= self.step_ids[h : h + m] == self.step_ids[:m] + h
         return np.nonzero(ok)[0].astype(np.int64)
 
+    def run_ends(self) -> np.ndarray:
+        """(N,) row index of the last row of each row's run of consecutive steps of one episode."""
+        n = len(self)
+        # row i ends its run unless row i+1 is the same episode's next step
+        cont = (self.episode_ids[1:] == self.episode_ids[:-1]) & (self.step_ids[1:] == self.step_ids[:-1] + 1)
+        last_rows = np.append(np.nonzero(~cont)[0], n - 1) if n else np.zeros(0, dtype=np.int64)
+        return last_rows[np.searchsorted(last_rows, np.arange(n))].astype(np.int64)
+
+    def padded_label_segments(
+        self, horizon: int, starts: np.ndarray, keep_dims: Sequence[int] = ()
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Label segments from any row; steps past the episode's last step repeat it as a hold.
+
+        A hold zeroes every action dim except keep_dims (the gripper), which keep the last step's
+        value: with delta actions that is "stay where the episode ended", what the expert scripts do
+        after their last stage. Without it no segment starts in an episode's last H-1 steps, and the
+        tasks that end on the gripper's release never train the policy to start one.
+        """
+        st = np.asarray(starts, dtype=np.int64)
+        if horizon < 1:
+            msg = f"horizon must be >= 1, got {horizon}"
+            raise DatasetError(msg)
+        if st.size and (st.min() < 0 or st.max() >= len(self)):
+            msg = f"segment starts must index the {len(self)} rows, got range [{st.min()}, {st.max()}]"
+            raise DatasetError(msg)
+        bad = [d for d in keep_dims if not 0 <= d < self.action_dim]
+        if bad:
+            msg = f"keep_dims {bad} are outside the {self.action_dim} action dims"
+            raise DatasetError(msg)
+        labels = self.actions if self.labels is None else self.labels
+        end = self.run_ends()[st]
+        idx = st[:, None] + np.arange(horizon)[None]
+        past = idx > end[:, None]
+        segs = labels[np.minimum(idx, end[:, None])].copy()
+        hold = np.zeros(self.action_dim, dtype=bool)
+        hold[list(keep_dims)] = True
+        segs[past[:, :, None] & ~hold[None, None, :]] = 0.0
+        return self.states[st], segs, self.instruction_ids[st]  # type: ignore[index]
+
     def segments(self, horizon: int, starts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(start states (M,D), action segments (M,H,A), instruction ids (M,)) for segment starts."""
         st = self.segment_starts(horizon) if starts is None else np.asarray(starts, dtype=np.int64)
@@ -301,6 +340,10 @@ class Phase1Config:
     # default and the committed checkpoints) or "bernoulli" (an open/closed event per step; measured
     # and not adopted, models/README.md)
     policy_gripper_head: str = "gaussian"
+    # the policy's segments near an episode's end (TransitionDataset.padded_label_segments): "none"
+    # starts segments only where H recorded steps follow (the committed checkpoints before this key);
+    # "hold" starts one at every step and pads past the last with a hold (zero motion, last gripper)
+    policy_end_padding: str = "none"
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
     # per-dim divisor of the discrepancy before tau_delta's norms: "delta_std" (the training data's
@@ -362,6 +405,9 @@ class Phase1Config:
 
         if self.policy_gripper_head not in GRIPPER_HEADS:
             msg = f"Phase1Config.policy_gripper_head must be one of {GRIPPER_HEADS}, got {self.policy_gripper_head!r}"
+            raise ConfigError(msg)
+        if self.policy_end_padding not in ("none", "hold"):
+            msg = f"Phase1Config.policy_end_padding must be 'none' or 'hold', got {self.policy_end_padding!r}"
             raise ConfigError(msg)
         if self.lr_decay not in ("none", "cosine"):
             msg = f"Phase1Config.lr_decay must be 'none' or 'cosine', got {self.lr_decay!r}"
@@ -512,7 +558,10 @@ def train_phase1(
             raise DatasetError(msg)
         # DART episodes add the expert's corrections of noisy executions to the policy's data
         pol_data = concat([pol_data, d_dart])
-    pol_starts = pol_data.segment_starts(config.horizon)
+    pad_end = config.policy_end_padding == "hold"
+    # the dims a hold keeps from the episode's last step: the gripper (index 6 of the 7-dim action)
+    hold_keep = (6,) if d_mix.action_dim == 7 else ()
+    pol_starts = np.arange(len(pol_data)) if pad_end else pol_data.segment_starts(config.horizon)
     if pol_starts.size == 0:
         msg = f"the policy's data ({config.policy_data}) has no {config.horizon}-step segments"
         raise DatasetError(msg)
@@ -615,6 +664,7 @@ def train_phase1(
         # -CT draws nothing extra, so its batches (and checkpoint) do not depend on cycle_horizon
         rollout_cyc = stage != "align" and config.lambda_cyc > 0 and config.cycle_horizon > 1
         cyc_starts = data.segment_starts(config.cycle_horizon) if rollout_cyc else starts
+        align_starts = np.arange(len(data)) if pad_end else starts
         if stage == "align" and starts.size == 0:
             msg = f"D_hq has no {config.horizon}-step segments for policy alignment"
             raise DatasetError(msg)
@@ -652,9 +702,12 @@ def train_phase1(
                     loss = config.lambda_dyn * terms["dyn"] if stage == "joint" else terms["dyn"]
                     loss = loss + config.lambda_inv * terms["inv"] + config.lambda_cyc * terms["cyc"]
                 if stage != "refine":
-                    pdata, pstarts = (pol_data, pol_starts) if stage == "joint" else (data, starts)
+                    pdata, pstarts = (pol_data, pol_starts) if stage == "joint" else (data, align_starts)
                     seg_rows = pstarts[rng.integers(0, pstarts.size, size=bs)]
-                    s0, segs, iid = pdata.label_segments(config.horizon, seg_rows)
+                    if pad_end:
+                        s0, segs, iid = pdata.padded_label_segments(config.horizon, seg_rows, hold_keep)
+                    else:
+                        s0, segs, iid = pdata.label_segments(config.horizon, seg_rows)
                     instr = pdata.instruction_strings(iid)
                     st0 = to_t(s0)
                     terms["policy"] = policy.nll(st0, instr, to_t(segs)).mean() / (config.horizon * a_dim)

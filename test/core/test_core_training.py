@@ -250,3 +250,67 @@ def test_policy_ema_averages_the_policy_only_and_resumes(toy_data, tmp_path: Pat
     resumed = train_phase1(ema_cfg, mix, hq, spec, tmp_path / "cut", progress=False)
     for x, y in zip(avg.policy.state_dict().values(), resumed.policy.state_dict().values(), strict=True):
         assert torch.allclose(x, y, atol=1e-6)
+
+
+def test_padded_label_segments_hold_past_the_episode_end() -> None:
+    """A segment may start at any row; steps past its run's last step hold (zero motion, last gripper)."""
+    acts = np.zeros((7, 7), dtype=np.float32)
+    acts[:, 0] = np.arange(7) + 1.0
+    acts[:, 6] = [1, 1, 1, 0, 1, 1, 1]
+    labels = acts * 2.0  # the commanded actions are the targets, as in label_segments
+    labels[:, 6] = acts[:, 6]
+    ds = TransitionDataset(
+        states=np.arange(14, dtype=np.float32).reshape(7, 2), actions=acts,
+        next_states=np.zeros((7, 2)), episode_ids=[0, 0, 0, 0, 1, 1, 1], step_ids=[0, 1, 2, 3, 0, 1, 5],
+        labels=labels,
+    )
+    # episode 1 skips steps 2-4: its rows 4-5 and row 6 are separate runs
+    np.testing.assert_array_equal(ds.run_ends(), [3, 3, 3, 3, 5, 5, 6])
+    s0, seg, _ = ds.padded_label_segments(3, np.array([0, 2, 3, 5, 6]), keep_dims=(6,))
+    assert seg.shape == (5, 3, 7)
+    np.testing.assert_array_equal(s0[:, 0], [0, 4, 6, 10, 12])
+    np.testing.assert_array_equal(seg[0], labels[0:3])  # whole segments are label_segments' rows
+    np.testing.assert_array_equal(seg[1, :2], labels[2:4])
+    np.testing.assert_array_equal(seg[1, 2], [0, 0, 0, 0, 0, 0, 0])  # past the release: hold it open
+    np.testing.assert_array_equal(seg[2, 1:], [[0] * 6 + [0]] * 2)
+    np.testing.assert_array_equal(seg[3, 1:, 0], [0, 0])  # the run ends at row 5, not at the episode's
+    np.testing.assert_array_equal(seg[3, 1:, 6], [1, 1])  # gripper stays closed as commanded last
+    np.testing.assert_array_equal(seg[4, :, 6], [1, 1, 1])
+    np.testing.assert_array_equal(ds.padded_label_segments(1, np.arange(7))[1][:, 0], labels)
+    with pytest.raises(DatasetError, match="segment starts must index"):
+        ds.padded_label_segments(3, np.array([7]))
+    with pytest.raises(DatasetError, match="keep_dims"):
+        ds.padded_label_segments(3, np.array([0]), keep_dims=(7,))
+    assert TransitionDataset(np.zeros((0, 2)), np.zeros((0, 7)), np.zeros((0, 2)), [], []).run_ends().size == 0
+
+
+def _ends_on_release(n_episodes: int) -> TransitionDataset:
+    """Episodes of 10 steps: still and closed, then the last step opens where state 0 says "seated"."""
+    rows = n_episodes * 10
+    step = np.tile(np.arange(10), n_episodes)
+    states = np.stack([step == 9, step / 9.0], axis=1).astype(np.float32)
+    acts = np.zeros((rows, 7), dtype=np.float32)
+    acts[:, :6] = np.random.default_rng(0).normal(0.0, 0.01, size=(rows, 6))  # small servo motions
+    acts[:, 6] = (step < 9).astype(np.float32)
+    return TransitionDataset(states, acts, states.copy(), np.repeat(np.arange(n_episodes), 10), step)
+
+
+def test_policy_end_padding_teaches_the_last_step() -> None:
+    """With hold padding the policy learns the release that only an episode's last step shows."""
+    with pytest.raises(ConfigError, match="policy_end_padding"):
+        Phase1Config(policy_end_padding="zeros")
+    assert Phase1Config().policy_end_padding == "none"  # configs saved before the key trained so
+    torch.set_num_threads(1)
+    data = _ends_on_release(40)
+    # without padding no 4-step segment starts at step 9, the only one that opens
+    assert not np.any(data.step_ids[data.segment_starts(4)] == 9)
+    cfg = small_config(
+        epochs_joint=30, epochs_refine=0, epochs_align=0, policy_data="hq", policy_ema=0.0,
+        policy_end_padding="hold", holdout_fraction=0.0, n_components=2, batch_size=64,
+    )
+    res = train_phase1(cfg, data, data, StateSpec(("seated", "progress")), None, progress=False)
+    rng = np.random.default_rng(0)
+    last = res.policy.sample(np.array([1.0, 1.0]), "", k=200, horizon=4, rng=rng)
+    before = res.policy.sample(np.array([0.0, 8 / 9]), "", k=200, horizon=4, rng=rng)
+    assert (last[:, 0, 6] < 0.5).mean() > 0.9  # opens at the release state
+    assert (before[:, 0, 6] > 0.5).mean() > 0.9  # and not one step early
