@@ -133,12 +133,12 @@ class TransitionDataset:
     def padded_label_segments(
         self, horizon: int, starts: np.ndarray, keep_dims: Sequence[int] = ()
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Label segments from any row; steps past the episode's last step repeat it as a hold.
+        """Label segments from any row; steps past the run's last step repeat its keep_dims, others are 0.
 
-        A hold zeroes every action dim except keep_dims (the gripper), which keep the last step's
-        value: with delta actions that is "stay where the episode ended", what the expert scripts do
-        after their last stage. Without it no segment starts in an episode's last H-1 steps, and the
-        tasks that end on the gripper's release never train the policy to start one.
+        With delta actions and keep_dims = the gripper that is a hold, "stay where the episode
+        ended"; with every dim the last action goes on (a task that ends mid-push keeps pushing).
+        Without padding no segment starts in an episode's last H-1 steps, and the tasks that end on
+        the gripper's release never train the policy to start one.
         """
         st = np.asarray(starts, dtype=np.int64)
         if horizon < 1:
@@ -342,7 +342,8 @@ class Phase1Config:
     policy_gripper_head: str = "gaussian"
     # the policy's segments near an episode's end (TransitionDataset.padded_label_segments): "none"
     # starts segments only where H recorded steps follow (the committed checkpoints before this key);
-    # "hold" starts one at every step and pads past the last with a hold (zero motion, last gripper)
+    # "hold" starts one at every step and pads past the last with a hold (zero motion, last gripper);
+    # "repeat" pads with the last action itself (a task that ends mid-push keeps pushing)
     policy_end_padding: str = "none"
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
@@ -406,8 +407,11 @@ class Phase1Config:
         if self.policy_gripper_head not in GRIPPER_HEADS:
             msg = f"Phase1Config.policy_gripper_head must be one of {GRIPPER_HEADS}, got {self.policy_gripper_head!r}"
             raise ConfigError(msg)
-        if self.policy_end_padding not in ("none", "hold"):
-            msg = f"Phase1Config.policy_end_padding must be 'none' or 'hold', got {self.policy_end_padding!r}"
+        if self.policy_end_padding not in ("none", "hold", "repeat"):
+            msg = (
+                "Phase1Config.policy_end_padding must be 'none', 'hold' or 'repeat', "
+                f"got {self.policy_end_padding!r}"
+            )
             raise ConfigError(msg)
         if self.lr_decay not in ("none", "cosine"):
             msg = f"Phase1Config.lr_decay must be 'none' or 'cosine', got {self.lr_decay!r}"
@@ -558,9 +562,13 @@ def train_phase1(
             raise DatasetError(msg)
         # DART episodes add the expert's corrections of noisy executions to the policy's data
         pol_data = concat([pol_data, d_dart])
-    pad_end = config.policy_end_padding == "hold"
-    # the dims a hold keeps from the episode's last step: the gripper (index 6 of the 7-dim action)
-    hold_keep = (6,) if d_mix.action_dim == 7 else ()
+    pad_end = config.policy_end_padding != "none"
+    # the dims the padding keeps from the episode's last step: all of them (repeat), or the gripper
+    # (index 6 of the 7-dim action) with zero motion (hold)
+    if config.policy_end_padding == "repeat":
+        hold_keep: tuple[int, ...] = tuple(range(d_mix.action_dim))
+    else:
+        hold_keep = (6,) if d_mix.action_dim == 7 else ()
     pol_starts = np.arange(len(pol_data)) if pad_end else pol_data.segment_starts(config.horizon)
     if pol_starts.size == 0:
         msg = f"the policy's data ({config.policy_data}) has no {config.horizon}-step segments"

@@ -277,6 +277,9 @@ def test_padded_label_segments_hold_past_the_episode_end() -> None:
     np.testing.assert_array_equal(seg[3, 1:, 6], [1, 1])  # gripper stays closed as commanded last
     np.testing.assert_array_equal(seg[4, :, 6], [1, 1, 1])
     np.testing.assert_array_equal(ds.padded_label_segments(1, np.arange(7))[1][:, 0], labels)
+    # keeping every dim repeats the last step (policy_end_padding: repeat): a push goes on pushing
+    rep = ds.padded_label_segments(3, np.array([5]), keep_dims=range(7))[1][0]
+    np.testing.assert_array_equal(rep, labels[[5, 5, 5]])
     with pytest.raises(DatasetError, match="segment starts must index"):
         ds.padded_label_segments(3, np.array([7]))
     with pytest.raises(DatasetError, match="keep_dims"):
@@ -300,6 +303,7 @@ def test_policy_end_padding_teaches_the_last_step() -> None:
     with pytest.raises(ConfigError, match="policy_end_padding"):
         Phase1Config(policy_end_padding="zeros")
     assert Phase1Config().policy_end_padding == "none"  # configs saved before the key trained so
+    assert Phase1Config(policy_end_padding="repeat").policy_end_padding == "repeat"
     torch.set_num_threads(1)
     data = _ends_on_release(40)
     # without padding no 4-step segment starts at step 9, the only one that opens
