@@ -43,9 +43,9 @@ phase1:
                        obj1.rel_ee.x, obj1.rel_ee.y, obj1.rel_ee.z, obj1.rel_goal.x, obj1.rel_goal.y, obj1.rel_goal.z]
   policy_fine_scale: 0.02
   # gaussian: the gripper is one more Gaussian dim of the segment. bernoulli (an open/closed event
-  # per step) raised base success (62.4% vs 57.6% in results/main_bernoulli) but made argmin-E_feas
-  # selection pick segments that start with a still step (-R 7.6%, full 14.2%); models/README.md,
-  # "Tried and not adopted"
+  # per step; tried before policy_end_padding) raised base success (62.4% vs 57.6%,
+  # results/main_bernoulli) but made argmin-E_feas selection pick segments that start with a still
+  # step (-R 7.6%, full 14.2%); models/README.md, "Tried and not adopted"
   policy_gripper_head: gaussian
   # the tasks end on the gripper's release, in the last recorded step: with only full 8-step segments
   # the policy never trained one that starts at the release (P(open) 0-3% at the expert's shelf

@@ -12,8 +12,8 @@ def register(subparsers: Any) -> None:
     """Add the `demo` subcommand."""
     p = subparsers.add_parser("demo", help="run one episode on the simulated arm through the full graph",
                               description=__doc__)
-    p.add_argument("--task", default="drawer_cycle",
-                   help="task (default drawer_cycle, where the full system does best in results/main)")
+    p.add_argument("--task", default="table_busy",
+                   help="task (default table_busy, where the full system does best in results/main: 95%%)")
     p.add_argument("--variant", default="full", help="variant (default full)")
     p.add_argument("--seed", type=int, default=0, help="base seed")
     p.add_argument("--models", type=Path, default=Path("models"), help="checkpoint folder")

@@ -7,11 +7,13 @@ The gripper (the last action dim, 0 open .. 1 closed) is either one more Gaussia
 ("bernoulli"). H is fixed when the model is built. Training minimizes the segment NLL (L_policy):
 -log sum_m pi_m N_m(motion [, gripper]) [Bern_m(gripper)].
 
-What the Bernoulli head does here (models/README.md, "Tried and not adopted"): as a Gaussian dim
-the gripper is a small part of the segment likelihood, so the cloned policy learned the moment of
-letting go poorly (P(open) 0-3% at the expert's own release states on shelf_insert), and its
-commands between 0 and 1 loosen the squeeze on a held block. The Bernoulli head fixes both and
-raised base success (62.4% vs 57.6%, shelf_insert 34% vs 24%), but it learned the expert's
+What the Bernoulli head does here (models/README.md, "Tried and not adopted"): it was tried when
+a Gaussian-head policy opened at the expert's own shelf_insert release states with P = 0-3%, and
+its commands between 0 and 1 loosened the squeeze on a held block. (Most of that P turned out to
+be the training data: no segment started at the release, an episode's last step, until
+Phase1Config.policy_end_padding; with it the Gaussian head opens there with P = 0.44-0.64.) The
+Bernoulli head, on the unpadded data, raised base success (62.4% vs 57.6%, shelf_insert 34% vs
+24%), but it learned the expert's
 still hold while the gripper closes so sharply that argmin-E_feas selection kept picking segments
 that start with that still step, and the arm stalled after its grasps (-R 7.6% vs 39.4%, full
 14.2% vs 51.6%). Checkpoints saved before the field existed load as "gaussian".
