@@ -131,14 +131,15 @@ class TransitionDataset:
         return last_rows[np.searchsorted(last_rows, np.arange(n))].astype(np.int64)
 
     def padded_label_segments(
-        self, horizon: int, starts: np.ndarray, keep_dims: Sequence[int] = ()
+        self, horizon: int, starts: np.ndarray, keep_dims: Sequence[int] = (), ends: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Label segments from any row; steps past the run's last step repeat its keep_dims, others are 0.
 
         With delta actions and keep_dims = the gripper that is a hold, "stay where the episode
         ended"; with every dim the last action goes on (a task that ends mid-push keeps pushing).
         Without padding no segment starts in an episode's last H-1 steps, and the tasks that end on
-        the gripper's release never train the policy to start one.
+        the gripper's release never train the policy to start one. ends: run_ends(), when the
+        caller draws many batches from one dataset.
         """
         st = np.asarray(starts, dtype=np.int64)
         if horizon < 1:
@@ -152,7 +153,12 @@ class TransitionDataset:
             msg = f"keep_dims {bad} are outside the {self.action_dim} action dims"
             raise DatasetError(msg)
         labels = self.actions if self.labels is None else self.labels
-        end = self.run_ends()[st]
+        if ends is None:
+            ends = self.run_ends()
+        elif ends.shape != (len(self),):
+            msg = f"ends must be run_ends() of these {len(self)} rows, got shape {ends.shape}"
+            raise DatasetError(msg)
+        end = ends[st]
         idx = st[:, None] + np.arange(horizon)[None]
         past = idx > end[:, None]
         segs = labels[np.minimum(idx, end[:, None])].copy()
@@ -570,6 +576,8 @@ def train_phase1(
     else:
         hold_keep = (6,) if d_mix.action_dim == 7 else ()
     pol_starts = np.arange(len(pol_data)) if pad_end else pol_data.segment_starts(config.horizon)
+    # computed once: every padded batch of a stage draws from the same dataset
+    run_ends = {"joint": pol_data.run_ends(), "align": hq_train.run_ends()} if pad_end else {}
     if pol_starts.size == 0:
         msg = f"the policy's data ({config.policy_data}) has no {config.horizon}-step segments"
         raise DatasetError(msg)
@@ -713,7 +721,9 @@ def train_phase1(
                     pdata, pstarts = (pol_data, pol_starts) if stage == "joint" else (data, align_starts)
                     seg_rows = pstarts[rng.integers(0, pstarts.size, size=bs)]
                     if pad_end:
-                        s0, segs, iid = pdata.padded_label_segments(config.horizon, seg_rows, hold_keep)
+                        s0, segs, iid = pdata.padded_label_segments(
+                            config.horizon, seg_rows, hold_keep, run_ends[stage]
+                        )
                     else:
                         s0, segs, iid = pdata.label_segments(config.horizon, seg_rows)
                     instr = pdata.instruction_strings(iid)

@@ -280,6 +280,11 @@ def test_padded_label_segments_hold_past_the_episode_end() -> None:
     # keeping every dim repeats the last step (policy_end_padding: repeat): a push goes on pushing
     rep = ds.padded_label_segments(3, np.array([5]), keep_dims=range(7))[1][0]
     np.testing.assert_array_equal(rep, labels[[5, 5, 5]])
+    # precomputed run ends (what train_phase1 passes for every batch) give the same segments
+    again = ds.padded_label_segments(3, np.array([0, 2, 3, 5, 6]), (6,), ds.run_ends())[1]
+    np.testing.assert_array_equal(again, seg)
+    with pytest.raises(DatasetError, match="ends must be run_ends"):
+        ds.padded_label_segments(3, np.array([0]), ends=np.zeros(3, dtype=np.int64))
     with pytest.raises(DatasetError, match="segment starts must index"):
         ds.padded_label_segments(3, np.array([7]))
     with pytest.raises(DatasetError, match="keep_dims"):
