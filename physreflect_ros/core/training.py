@@ -130,6 +130,19 @@ class TransitionDataset:
         last_rows = np.append(np.nonzero(~cont)[0], n - 1) if n else np.zeros(0, dtype=np.int64)
         return last_rows[np.searchsorted(last_rows, np.arange(n))].astype(np.int64)
 
+    def padded_starts(self, horizon: int) -> np.ndarray:
+        """Rows a padded segment may start at: H steps follow, or only its episode's last steps do.
+
+        A run that ends at a gap in the step ids (a lost Transition) is not padded: a hold there
+        would teach a stop in mid-episode. Its last H-1 rows start no segment, as in segment_starts.
+        """
+        n = len(self)
+        ends = self.run_ends()
+        rows = np.arange(n, dtype=np.int64)
+        nxt = np.minimum(ends + 1, max(n - 1, 0))
+        episode_last = (ends == n - 1) | (self.episode_ids[nxt] != self.episode_ids[ends])
+        return rows[episode_last | (rows + horizon - 1 <= ends)]
+
     def padded_label_segments(
         self, horizon: int, starts: np.ndarray, keep_dims: Sequence[int] = (), ends: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -155,7 +168,8 @@ class TransitionDataset:
         labels = self.actions if self.labels is None else self.labels
         if ends is None:
             ends = self.run_ends()
-        elif ends.shape != (len(self),):
+        ends = np.asarray(ends, dtype=np.int64)
+        if ends.shape != (len(self),):
             msg = f"ends must be run_ends() of these {len(self)} rows, got shape {ends.shape}"
             raise DatasetError(msg)
         end = ends[st]
@@ -575,7 +589,10 @@ def train_phase1(
         hold_keep: tuple[int, ...] = tuple(range(d_mix.action_dim))
     else:
         hold_keep = (6,) if d_mix.action_dim == 7 else ()
-    pol_starts = np.arange(len(pol_data)) if pad_end else pol_data.segment_starts(config.horizon)
+    # padding assumes an episode ends where its task ended: D_hq holds the expert's successful
+    # episodes and `train phase1 --dart` loads only the successful DART ones (with policy_data:
+    # mix, the noisy episodes that time out are padded too)
+    pol_starts = pol_data.padded_starts(config.horizon) if pad_end else pol_data.segment_starts(config.horizon)
     # computed once: every padded batch of a stage draws from the same dataset
     run_ends = {"joint": pol_data.run_ends(), "align": hq_train.run_ends()} if pad_end else {}
     if pol_starts.size == 0:
@@ -680,8 +697,8 @@ def train_phase1(
         # -CT draws nothing extra, so its batches (and checkpoint) do not depend on cycle_horizon
         rollout_cyc = stage != "align" and config.lambda_cyc > 0 and config.cycle_horizon > 1
         cyc_starts = data.segment_starts(config.cycle_horizon) if rollout_cyc else starts
-        align_starts = np.arange(len(data)) if pad_end else starts
-        if stage == "align" and starts.size == 0:
+        align_starts = data.padded_starts(config.horizon) if pad_end else starts
+        if stage == "align" and align_starts.size == 0:
             msg = f"D_hq has no {config.horizon}-step segments for policy alignment"
             raise DatasetError(msg)
         for epoch in range(done[stage], epochs[stage]):

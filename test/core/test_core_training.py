@@ -258,7 +258,8 @@ def test_padded_label_segments_hold_past_the_episode_end() -> None:
     acts[:, 0] = np.arange(7) + 1.0
     acts[:, 6] = [1, 1, 1, 0, 1, 1, 1]
     labels = acts * 2.0  # the commanded actions are the targets, as in label_segments
-    labels[:, 6] = acts[:, 6]
+    labels[:, 6] = [1, 1, 1, 0, 1, 1, 1]
+    acts[:, 6] = 0.5  # executed gripper differs from the commanded: the padding must keep the label's
     ds = TransitionDataset(
         states=np.arange(14, dtype=np.float32).reshape(7, 2), actions=acts,
         next_states=np.zeros((7, 2)), episode_ids=[0, 0, 0, 0, 1, 1, 1], step_ids=[0, 1, 2, 3, 0, 1, 5],
@@ -273,9 +274,14 @@ def test_padded_label_segments_hold_past_the_episode_end() -> None:
     np.testing.assert_array_equal(seg[1, :2], labels[2:4])
     np.testing.assert_array_equal(seg[1, 2], [0, 0, 0, 0, 0, 0, 0])  # past the release: hold it open
     np.testing.assert_array_equal(seg[2, 1:], [[0] * 6 + [0]] * 2)
-    np.testing.assert_array_equal(seg[3, 1:, 0], [0, 0])  # the run ends at row 5, not at the episode's
+    np.testing.assert_array_equal(seg[3, 0], labels[5])
+    np.testing.assert_array_equal(seg[3, 1:, :6], np.zeros((2, 6)))  # the run ends at row 5 (a gap)
     np.testing.assert_array_equal(seg[3, 1:, 6], [1, 1])  # gripper stays closed as commanded last
-    np.testing.assert_array_equal(seg[4, :, 6], [1, 1, 1])
+    np.testing.assert_array_equal(seg[4], [labels[6], [0] * 6 + [1], [0] * 6 + [1]])
+    # but training starts no padded segment at a gap: rows 4-5 end at one, row 6 ends episode 1
+    np.testing.assert_array_equal(ds.padded_starts(3), [0, 1, 2, 3, 6])
+    np.testing.assert_array_equal(ds.padded_starts(2), [0, 1, 2, 3, 4, 6])
+    assert ds.padded_starts(1).size == 7
     np.testing.assert_array_equal(ds.padded_label_segments(1, np.arange(7))[1][:, 0], labels)
     # keeping every dim repeats the last step (policy_end_padding: repeat): a push goes on pushing
     rep = ds.padded_label_segments(3, np.array([5]), keep_dims=range(7))[1][0]
@@ -289,7 +295,8 @@ def test_padded_label_segments_hold_past_the_episode_end() -> None:
         ds.padded_label_segments(3, np.array([7]))
     with pytest.raises(DatasetError, match="keep_dims"):
         ds.padded_label_segments(3, np.array([0]), keep_dims=(7,))
-    assert TransitionDataset(np.zeros((0, 2)), np.zeros((0, 7)), np.zeros((0, 2)), [], []).run_ends().size == 0
+    empty = TransitionDataset(np.zeros((0, 2)), np.zeros((0, 7)), np.zeros((0, 2)), [], [])
+    assert empty.run_ends().size == 0 and empty.padded_starts(3).size == 0
 
 
 def _ends_on_release(n_episodes: int) -> TransitionDataset:
@@ -323,3 +330,22 @@ def test_policy_end_padding_teaches_the_last_step() -> None:
     before = res.policy.sample(np.array([0.0, 8 / 9]), "", k=200, horizon=4, rng=rng)
     assert (last[:, 0, 6] < 0.5).mean() > 0.9  # opens at the release state
     assert (before[:, 0, 6] > 0.5).mean() > 0.9  # and not one step early
+
+
+def test_end_padding_through_every_policy_stage(toy_data, tmp_path: Path) -> None:
+    """hold/repeat padding runs through stage (a) with DART data and stage (c), on other policy batches than none."""
+    mix, hq = toy_data
+    spec = toy_state_spec()
+    kw = dict(epochs_joint=1, epochs_refine=0, epochs_align=1, max_steps_per_epoch=3, align_steps_per_epoch=2,
+              policy_data="hq")
+    runs = {
+        pad: train_phase1(small_config(policy_end_padding=pad, **kw), mix, hq, spec, tmp_path / pad,
+                          progress=False, d_dart=hq)
+        for pad in ("none", "hold", "repeat")
+    }
+    for pad in ("hold", "repeat"):
+        assert [r["stage"] for r in runs[pad].metrics["history"]] == ["joint", "align"]
+        assert load_checkpoint(tmp_path / pad / "checkpoint.pt", spec).config["policy_end_padding"] == pad
+        assert runs[pad].metrics["history"][0]["policy"] != pytest.approx(
+            runs["none"].metrics["history"][0]["policy"], rel=1e-9
+        )
