@@ -47,9 +47,10 @@ phase1:
   # results/main_bernoulli) but made argmin-E_feas selection pick segments that start with a still
   # step (-R 7.6%, full 14.2%); models/README.md, "Tried and not adopted"
   policy_gripper_head: gaussian
-  # the tasks end on the gripper's release, in the last recorded step: with only full 8-step segments
-  # the policy never trained one that starts at the release (P(open) 0-3% at the expert's shelf
-  # release state). hold: a segment starts at every step, padded past the end with a hold
+  # four of the five tasks end on the gripper's release, in the last recorded step: with only full
+  # 8-step segments the policy never trained one that starts at the release (P(open) 0-3% at the
+  # expert's shelf release state). hold: a segment starts at every step, padded past the end with a
+  # hold (zero motion, last gripper command); models/README.md
   policy_end_padding: hold
   tau_e_quantile: 0.95        # tau_E = 95% quantile of held-out executed expert segment energies
   tau_delta_quantile: 0.95    # tau_delta = 95% quantile of held-out one-step discrepancy norms
