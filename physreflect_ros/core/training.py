@@ -592,9 +592,17 @@ def train_phase1(
     # padding assumes an episode ends where its task ended: D_hq holds the expert's successful
     # episodes and `train phase1 --dart` loads only the successful DART ones (with policy_data:
     # mix, the noisy episodes that time out are padded too)
-    pol_starts = pol_data.padded_starts(config.horizon) if pad_end else pol_data.segment_starts(config.horizon)
-    # computed once: every padded batch of a stage draws from the same dataset
-    run_ends = {"joint": pol_data.run_ends(), "align": hq_train.run_ends()} if pad_end else {}
+    # the policy's (data, segment starts, run ends) in the stages that train it, (a) and (c), computed
+    # once: every batch of a stage draws from the same rows
+    policy_rows = {
+        stage: (
+            d,
+            d.padded_starts(config.horizon) if pad_end else d.segment_starts(config.horizon),
+            d.run_ends() if pad_end else None,
+        )
+        for stage, d in (("joint", pol_data), ("align", hq_train))
+    }
+    pol_starts = policy_rows["joint"][1]
     if pol_starts.size == 0:
         msg = f"the policy's data ({config.policy_data}) has no {config.horizon}-step segments"
         raise DatasetError(msg)
@@ -697,8 +705,7 @@ def train_phase1(
         # -CT draws nothing extra, so its batches (and checkpoint) do not depend on cycle_horizon
         rollout_cyc = stage != "align" and config.lambda_cyc > 0 and config.cycle_horizon > 1
         cyc_starts = data.segment_starts(config.cycle_horizon) if rollout_cyc else starts
-        align_starts = data.padded_starts(config.horizon) if pad_end else starts
-        if stage == "align" and align_starts.size == 0:
+        if stage == "align" and policy_rows["align"][1].size == 0:
             msg = f"D_hq has no {config.horizon}-step segments for policy alignment"
             raise DatasetError(msg)
         for epoch in range(done[stage], epochs[stage]):
@@ -735,12 +742,10 @@ def train_phase1(
                     loss = config.lambda_dyn * terms["dyn"] if stage == "joint" else terms["dyn"]
                     loss = loss + config.lambda_inv * terms["inv"] + config.lambda_cyc * terms["cyc"]
                 if stage != "refine":
-                    pdata, pstarts = (pol_data, pol_starts) if stage == "joint" else (data, align_starts)
+                    pdata, pstarts, pends = policy_rows[stage]
                     seg_rows = pstarts[rng.integers(0, pstarts.size, size=bs)]
-                    if pad_end:
-                        s0, segs, iid = pdata.padded_label_segments(
-                            config.horizon, seg_rows, hold_keep, run_ends[stage]
-                        )
+                    if pends is not None:
+                        s0, segs, iid = pdata.padded_label_segments(config.horizon, seg_rows, hold_keep, pends)
                     else:
                         s0, segs, iid = pdata.label_segments(config.horizon, seg_rows)
                     instr = pdata.instruction_strings(iid)
