@@ -10,7 +10,7 @@ import pytest
 
 from physreflect_ros.bag.dataset import iter_transitions, load_bags
 from physreflect_ros.bag.plain import plain_equal
-from physreflect_ros.cli.collect import episode_seed, episode_source
+from physreflect_ros.cli.collect import episode_seed, episode_source, parse_max_steps
 from physreflect_ros.cli.main import main
 from physreflect_ros.graph.episode import run_episode
 from physreflect_ros.graph.records import comparable
@@ -49,3 +49,31 @@ def test_seeds_and_sources_are_deterministic_and_distinct() -> None:
     assert "policy" in [episode_source("mix", e, True) for e in range(3)]
     assert {episode_source("hq", e, True) for e in range(5)} == {"expert"}
     assert np.issubdtype(type(episode_seed(0, "lid_open", 0)), np.integer) or isinstance(episode_seed(0, "x", 0), int)
+
+
+def test_max_steps_parses_caps_and_refuses_bad_ones() -> None:
+    tasks = ["drawer_cycle", "lid_open", "table_busy"]
+    assert parse_max_steps("0", tasks) == dict.fromkeys(tasks)
+    assert parse_max_steps("100", tasks) == dict.fromkeys(tasks, 100)
+    # a cap for a task this run does not collect is ignored, the others keep their own budget
+    assert parse_max_steps("drawer_cycle=220, lid_open=240,part_assembly=50", tasks) == {
+        "drawer_cycle": 220, "lid_open": 240, "table_busy": None}
+    for bad, why in (("drawer=220", "unknown task 'drawer'"), ("-1", ">= 0"), ("ten", "0, N or task=N"),
+                     ("table_busy=151", "above the task's own budget of 150")):
+        with pytest.raises(ValueError, match=why):
+            parse_max_steps(bad, tasks)
+
+
+def test_collect_max_steps_cuts_episodes_and_is_recorded(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "capped"
+    rc = main(["collect", "--task", "part_assembly", "--kind", "hq", "--episodes", "1", "--out", str(out),
+               "--seed", "4", "--max-steps", "part_assembly=12", "--no-progress", "--json"])
+    assert rc == 0
+    s = json.loads(capsys.readouterr().out)["part_assembly"]
+    assert s["max_steps"] == 12 and s["transitions"] == 12 and s["success"] == 0
+    assert len(list(iter_transitions(out / "part_assembly"))) == 12
+    meta = (out / "part_assembly" / "metadata.yaml").read_text()
+    assert '\\"max_steps\\": 12' in meta or '"max_steps": 12' in meta
+    assert main(["collect", "--task", "part_assembly", "--episodes", "1", "--out", str(tmp_path / "x"),
+                 "--max-steps", "part_assembly=999", "--no-progress"]) == 2
+    assert "above the task's own budget" in capsys.readouterr().err

@@ -35,6 +35,7 @@ import json
 import sys
 import time
 import zlib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +57,39 @@ def task_list(name: str) -> list[str] | None:
         return [name]
     print(f"error: unknown task {name!r}; known: {', '.join(TASK_IDS)} or all", file=sys.stderr)
     return None
+
+
+def parse_max_steps(text: str, tasks: list[str]) -> dict[str, int | None]:
+    """Per-task step caps of `--max-steps`: "0" (each task's own), "N" (all tasks) or "task=N,...".
+
+    A cap above a task's own budget is refused: run_episode never runs past Task.max_steps.
+    """
+    from physreflect_ros.sim.tasks import TASKS
+
+    caps: dict[str, int | None] = dict.fromkeys(tasks)
+    text = text.strip()
+    pairs = [("", text)] if "=" not in text else [kv.split("=", 1) for kv in text.split(",") if kv.strip()]
+    for raw_name, value in pairs:
+        name = raw_name.strip()
+        if name and name not in TASK_IDS:
+            msg = f"--max-steps names unknown task {name!r}; known: {', '.join(TASK_IDS)}"
+            raise ValueError(msg)
+        try:
+            n = int(value)
+        except ValueError:
+            msg = f"--max-steps wants 0, N or task=N[,task=N...], got {text!r}"
+            raise ValueError(msg) from None
+        if n < 0:
+            msg = f"--max-steps must be >= 0, got {n}"
+            raise ValueError(msg)
+        for t in [name] if name else tasks:
+            if t not in caps:
+                continue  # a cap for a task this run does not collect
+            if n > TASKS[t].max_steps:
+                msg = f"--max-steps {n} for {t} is above the task's own budget of {TASKS[t].max_steps} steps"
+                raise ValueError(msg)
+            caps[t] = n or None
+    return caps
 
 
 def episode_seed(base: int, task: str, episode: int, kind: str = "hq") -> int:
@@ -103,6 +137,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--disturbances", default="none",
                    help=f"disturbance level: {', '.join(LEVEL_NAMES)} (default none; mild_noise / strong_noise "
                         "are only the sensor and actuator noise of that level, for `train calibrate`)")
+    p.add_argument("--max-steps", default="0",
+                   help="step cap per episode, at most each task's own: 0 (default, the task's own), N, or "
+                        "task=N[,task=N...]; e.g. drawer_cycle=220,lid_open=240 rebuilds data collected under "
+                        "those tasks' earlier budgets")
     p.add_argument("--no-sim-state", action="store_true", help="do not store the simulator state per step")
     p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
     p.add_argument("--json", action="store_true", help="print the per-task summary as one JSON object")
@@ -123,13 +161,16 @@ def collect(
     dart_scale: float = 1.0,
     beta: float = 0.5,
     temperature: float = 0.3,
+    max_steps: Mapping[str, int | None] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Collect `episodes` per task into out/<task>/; returns per-task counts and success rates."""
     from tqdm import tqdm
 
     from physreflect_ros.bag.writer import BagWriter
     from physreflect_ros.graph.episode import run_episode
+    from physreflect_ros.sim.tasks import TASKS
 
+    caps = dict(max_steps or {})
     controller = None
     if policy_dir is not None and kind in ("mix", "dagger"):
         from physreflect_ros.core.controller import ExecutionConfig
@@ -148,10 +189,12 @@ def collect(
         per_src: dict[str, list[int]] = {}
         steps = 0
         t0 = time.perf_counter()
+        cap = caps.get(task) or TASKS[task].max_steps
         with BagWriter(bag_dir) as writer:
             writer.set_custom("physreflect.collect", json.dumps({"task": task, "kind": kind, "seed": seed,
                                                                   "episodes": episodes, "dart_scale": dart_scale,
-                                                                  "beta": beta, "temperature": temperature}))
+                                                                  "beta": beta, "temperature": temperature,
+                                                                  "max_steps": cap}))
             for e in range(episodes):
                 src = episode_source(kind, e, controller is not None)
                 res = run_episode(
@@ -165,6 +208,7 @@ def collect(
                     record_sim_state=record_sim_state,
                     dart_scale=dart_scale,
                     dagger_beta=beta,
+                    max_steps=cap,
                 )
                 per_src.setdefault(src, []).append(int(res.success))
                 steps += res.steps
@@ -177,6 +221,7 @@ def collect(
             "success": n_ok,
             "success_rate": n_ok / max(1, episodes),
             "by_source": {k: {"episodes": len(v), "success": sum(v)} for k, v in per_src.items()},
+            "max_steps": cap,
             "bag": str(bag_dir),
             "wall_s": round(time.perf_counter() - t0, 2),
         }
@@ -206,10 +251,15 @@ def _collect(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     try:
+        caps = parse_max_steps(args.max_steps, tasks)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
         summary = collect(
             tasks, args.kind, args.episodes, args.out, seed=args.seed, policy_dir=args.policy,
             disturbances=args.disturbances, record_sim_state=not args.no_sim_state, progress=not args.no_progress,
-            dart_scale=args.dart_scale, beta=args.beta, temperature=args.temperature,
+            dart_scale=args.dart_scale, beta=args.beta, temperature=args.temperature, max_steps=caps,
         )
     except (FileExistsError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
