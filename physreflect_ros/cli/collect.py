@@ -68,7 +68,10 @@ def parse_max_steps(text: str, tasks: list[str]) -> dict[str, int | None]:
 
     caps: dict[str, int | None] = dict.fromkeys(tasks)
     text = text.strip()
-    pairs = [("", text)] if "=" not in text else [kv.split("=", 1) for kv in text.split(",") if kv.strip()]
+    pairs = [["", text]] if "=" not in text else [kv.split("=", 1) for kv in text.split(",") if kv.strip()]
+    if any(len(p) != 2 for p in pairs):  # "task=N" mixed with a bare "N"
+        msg = f"--max-steps wants 0, N or task=N[,task=N...], got {text!r}"
+        raise ValueError(msg)
     for raw_name, value in pairs:
         name = raw_name.strip()
         if name and name not in TASK_IDS:
