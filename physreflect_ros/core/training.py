@@ -130,14 +130,15 @@ class TransitionDataset:
         last_rows = np.append(np.nonzero(~cont)[0], n - 1) if n else np.zeros(0, dtype=np.int64)
         return last_rows[np.searchsorted(last_rows, np.arange(n))].astype(np.int64)
 
-    def padded_starts(self, horizon: int) -> np.ndarray:
+    def padded_starts(self, horizon: int, ends: np.ndarray | None = None) -> np.ndarray:
         """Rows a padded segment may start at: H steps follow, or only its episode's last steps do.
 
         A run that ends at a gap in the step ids (a lost Transition) is not padded: a hold there
         would teach a stop in mid-episode. Its last H-1 rows start no segment, as in segment_starts.
+        ends: run_ends(), when the caller has it already.
         """
         n = len(self)
-        ends = self.run_ends()
+        ends = self.run_ends() if ends is None else np.asarray(ends, dtype=np.int64)
         rows = np.arange(n, dtype=np.int64)
         nxt = np.minimum(ends + 1, max(n - 1, 0))
         episode_last = (ends == n - 1) | (self.episode_ids[nxt] != self.episode_ids[ends])
@@ -594,14 +595,11 @@ def train_phase1(
     # mix, the noisy episodes that time out are padded too)
     # the policy's (data, segment starts, run ends) in the stages that train it, (a) and (c), computed
     # once: every batch of a stage draws from the same rows
-    policy_rows = {
-        stage: (
-            d,
-            d.padded_starts(config.horizon) if pad_end else d.segment_starts(config.horizon),
-            d.run_ends() if pad_end else None,
-        )
-        for stage, d in (("joint", pol_data), ("align", hq_train))
-    }
+    policy_rows: dict[str, tuple[TransitionDataset, np.ndarray, np.ndarray | None]] = {}
+    for stage_name, d in (("joint", pol_data), ("align", hq_train)):
+        ends = d.run_ends() if pad_end else None
+        starts_d = d.padded_starts(config.horizon, ends) if pad_end else d.segment_starts(config.horizon)
+        policy_rows[stage_name] = (d, starts_d, ends)
     pol_starts = policy_rows["joint"][1]
     if pol_starts.size == 0:
         msg = f"the policy's data ({config.policy_data}) has no {config.horizon}-step segments"

@@ -282,6 +282,7 @@ def test_padded_label_segments_hold_past_the_episode_end() -> None:
     np.testing.assert_array_equal(ds.padded_starts(3), [0, 1, 2, 3, 6])
     np.testing.assert_array_equal(ds.padded_starts(2), [0, 1, 2, 3, 4, 6])
     assert ds.padded_starts(1).size == 7
+    np.testing.assert_array_equal(ds.padded_starts(3, ds.run_ends()), [0, 1, 2, 3, 6])  # ends passed in
     np.testing.assert_array_equal(ds.padded_label_segments(1, np.arange(7))[1][:, 0], labels)
     # keeping every dim repeats the last step (policy_end_padding: repeat): a push goes on pushing
     rep = ds.padded_label_segments(3, np.array([5]), keep_dims=range(7))[1][0]
