@@ -307,6 +307,8 @@ def concat(parts: Sequence[TransitionDataset]) -> TransitionDataset:
 
 # ---------------------------------------------------------------------------------------- config
 
+END_PADDINGS = ("none", "hold", "repeat")  # Phase1Config.policy_end_padding
+
 
 @dataclass
 class Phase1Config:
@@ -428,11 +430,8 @@ class Phase1Config:
         if self.policy_gripper_head not in GRIPPER_HEADS:
             msg = f"Phase1Config.policy_gripper_head must be one of {GRIPPER_HEADS}, got {self.policy_gripper_head!r}"
             raise ConfigError(msg)
-        if self.policy_end_padding not in ("none", "hold", "repeat"):
-            msg = (
-                "Phase1Config.policy_end_padding must be 'none', 'hold' or 'repeat', "
-                f"got {self.policy_end_padding!r}"
-            )
+        if self.policy_end_padding not in END_PADDINGS:
+            msg = f"Phase1Config.policy_end_padding must be one of {END_PADDINGS}, got {self.policy_end_padding!r}"
             raise ConfigError(msg)
         if self.lr_decay not in ("none", "cosine"):
             msg = f"Phase1Config.lr_decay must be 'none' or 'cosine', got {self.lr_decay!r}"
