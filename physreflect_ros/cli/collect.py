@@ -68,10 +68,10 @@ def parse_max_steps(text: str, tasks: list[str]) -> dict[str, int | None]:
 
     caps: dict[str, int | None] = dict.fromkeys(tasks)
     text = text.strip()
+    usage = f"--max-steps wants 0, N or task=N[,task=N...], got {text!r}"
     pairs = [["", text]] if "=" not in text else [kv.split("=", 1) for kv in text.split(",") if kv.strip()]
     if any(len(p) != 2 for p in pairs):  # "task=N" mixed with a bare "N"
-        msg = f"--max-steps wants 0, N or task=N[,task=N...], got {text!r}"
-        raise ValueError(msg)
+        raise ValueError(usage)
     for raw_name, value in pairs:
         name = raw_name.strip()
         if name and name not in TASK_IDS:
@@ -80,8 +80,7 @@ def parse_max_steps(text: str, tasks: list[str]) -> dict[str, int | None]:
         try:
             n = int(value)
         except ValueError:
-            msg = f"--max-steps wants 0, N or task=N[,task=N...], got {text!r}"
-            raise ValueError(msg) from None
+            raise ValueError(usage) from None
         if n < 0:
             msg = f"--max-steps must be >= 0, got {n}"
             raise ValueError(msg)
