@@ -10,7 +10,7 @@ import pytest
 
 from physreflect_ros.bag.dataset import iter_transitions, load_bags
 from physreflect_ros.bag.plain import plain_equal
-from physreflect_ros.cli.collect import episode_seed, episode_source, parse_max_steps
+from physreflect_ros.cli.collect import episode_seed, episode_source, parse_max_steps, task_list
 from physreflect_ros.cli.main import main
 from physreflect_ros.graph.episode import run_episode
 from physreflect_ros.graph.records import comparable
@@ -63,6 +63,17 @@ def test_max_steps_parses_caps_and_refuses_bad_ones() -> None:
                      ("table_busy=151", "above the task's own budget of 150")):
         with pytest.raises(ValueError, match=why):
             parse_max_steps(bad, tasks)
+
+
+def test_task_list_takes_one_several_or_all(capsys: pytest.CaptureFixture[str]) -> None:
+    """--task: a task id, ids joined by commas (in that order), or all; anything else names the problem."""
+    assert task_list("lid_open") == ["lid_open"]
+    assert task_list("lid_open, drawer_cycle") == ["lid_open", "drawer_cycle"]
+    assert task_list("all") == ["table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly"]
+    for bad, why in (("lid_open,drawer", "unknown task 'drawer'"), ("lid_open,lid_open", "names a task twice"),
+                     ("", "unknown task ''")):
+        assert task_list(bad) is None
+        assert why in capsys.readouterr().err
 
 
 def test_collect_max_steps_cuts_episodes_and_is_recorded(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -50,13 +50,19 @@ EPISODE_ID_STRIDE = 100_000
 
 
 def task_list(name: str) -> list[str] | None:
-    """The tasks `--task NAME` names (a task id, or all), or None after printing why not."""
+    """The tasks `--task NAME` names (a task id, ids joined by commas, or all), or None after printing why not."""
     if name == "all":
         return list(TASK_IDS)
-    if name in TASK_IDS:
-        return [name]
-    print(f"error: unknown task {name!r}; known: {', '.join(TASK_IDS)} or all", file=sys.stderr)
-    return None
+    names = [n.strip() for n in name.split(",")]
+    bad = [n for n in names if n not in TASK_IDS]
+    if bad or not names:
+        print(f"error: unknown task {', '.join(map(repr, bad)) or repr(name)}; known: {', '.join(TASK_IDS)} or all",
+              file=sys.stderr)
+        return None
+    if len(set(names)) != len(names):
+        print(f"error: --task {name!r} names a task twice", file=sys.stderr)
+        return None
+    return names
 
 
 def parse_max_steps(text: str, tasks: list[str]) -> dict[str, int | None]:
@@ -120,7 +126,7 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--task", default="all", help=f"one of {', '.join(TASK_IDS)} or 'all' (default)")
+    p.add_argument("--task", default="all", help=f"one of {', '.join(TASK_IDS)}, several joined by commas, or 'all' (default)")
     p.add_argument(
         "--kind", choices=("hq", "mix", "dart", "dagger"), default="hq",
         help="hq: expert only; mix: expert + noisy (+ policy); dart: expert labels executed with noise; "

@@ -30,8 +30,10 @@ Sink = Callable[[str, str, dict[str, Any], int], None]
 # noise (sim.tasks.base.DartNoise), so the labels show how the expert corrects deviations
 # dagger: the policy (controller) acts on a fraction 1 - dagger_beta of the steps, the clean expert on
 # the rest, and the expert's action is recorded as commanded at every step: the expert's labels on the
-# states the policy itself visits (DAgger, Ross et al., 2011). The scripted expert is closed-loop within
-# each phase of its script, so its label is its correction from wherever the policy took the arm.
+# states the policy itself visits (DAgger, Ross et al., 2011). The labeller is the re-planning expert
+# (sim.env.Expert(replan=True)) where the task has one: it chooses each phase from the state, so after
+# the policy drops the object or closes on nothing its labels are the recovery, not the rest of a
+# script that assumes the object is still in hand
 SOURCES = ("policy", "expert", "noisy_expert", "dart", "dagger")
 
 
@@ -107,7 +109,7 @@ def run_episode(
     dart = None
     if source != "policy":
         rng = expert_rng if expert_rng is not None else np.random.default_rng(seed)
-        expert = env.expert(rng=rng, noisy=source == "noisy_expert")
+        expert = env.expert(rng=rng, noisy=source == "noisy_expert", replan=source == "dagger")
         if source == "dart":
             from physreflect_ros.sim.tasks.base import DartNoise
 

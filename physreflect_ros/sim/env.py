@@ -376,9 +376,12 @@ class Env:
         self._history = [obs]
 
     # ---- expert & rendering ----------------------------------------------------------------------
-    def expert(self, rng: np.random.Generator | None = None, noisy: bool = False) -> Expert:
-        """Scripted expert of this task (noisy adds action noise, aiming bias and gripper glitches)."""
-        return Expert(self.task_name, noisy=noisy, rng=rng)
+    def expert(self, rng: np.random.Generator | None = None, noisy: bool = False, replan: bool = False) -> Expert:
+        """Scripted expert of this task (noisy adds action noise, aiming bias and gripper glitches).
+
+        replan: choose each phase from the current state (Task.replan_phase), where the task has them.
+        """
+        return Expert(self.task_name, noisy=noisy, rng=rng, replan=replan)
 
     def render(self, camera: str = "overhead", width: int = 640, height: int = 480) -> np.ndarray:
         """RGB image (H, W, 3) uint8 from a named camera; never called inside step.
@@ -411,9 +414,16 @@ class Env:
 
 
 class Expert:
-    """Privileged scripted expert; act(env) returns the next action and restarts on each new episode."""
+    """Privileged scripted expert; act(env) returns the next action and restarts on each new episode.
 
-    def __init__(self, task: str, noisy: bool = False, rng: np.random.Generator | None = None) -> None:
+    replan=True: after every phase the next one is chosen from the state (Task.replan_phase), so the
+    expert recovers from a drop, a closed empty gripper or a half-open drawer instead of carrying on
+    with its script; tasks without replan phases fall back to the script (replans() says which).
+    """
+
+    def __init__(
+        self, task: str, noisy: bool = False, rng: np.random.Generator | None = None, replan: bool = False
+    ) -> None:
         if task not in TASKS:
             msg = f"unknown task {task!r}; known: {sorted(TASKS)}"
             raise ConfigError(msg)
@@ -423,6 +433,7 @@ class Expert:
         self.task_name = task
         self.noisy = noisy
         self.rng = rng
+        self.replan = replan
         self._episode: tuple[int, int] | None = None
         self._script: Iterator[np.ndarray] | None = None
 
@@ -431,13 +442,38 @@ class Expert:
         key = (id(env), env.episode)
         if self._script is None or self._episode != key:
             noise = ExpertNoise(self.rng, 1.0 if self.noisy else 0.0)
-            self._script = env.task.script(env, noise)
+            if self.replan and env.task.replan_phase(env, noise) is not None:
+                self._script = _replanning(env, noise)
+            else:
+                self._script = env.task.script(env, noise)
             self._episode = key
         try:
             return np.asarray(next(self._script), dtype=np.float64)
         except StopIteration:
             # script finished: hold still with the gripper open
             return np.zeros(7)
+
+
+def replans(task: str) -> bool:
+    """Whether a task's expert can re-plan from any state (it implements Task.replan_phase)."""
+    if task not in TASKS:
+        msg = f"unknown task {task!r}; known: {sorted(TASKS)}"
+        raise ConfigError(msg)
+    return TASKS[task].replan_phase is not Task.replan_phase
+
+
+def _replanning(env: Env, noise: ExpertNoise) -> Iterator[np.ndarray]:
+    # endless: one phase after another, each chosen from the state the previous one left
+    while True:
+        phase = env.task.replan_phase(env, noise)
+        n = 0
+        for a in phase or ():
+            n += 1
+            yield a
+        if n == 0:
+            # a phase with nothing to do (e.g. its target already reached): hold one step so the loop
+            # always advances the simulation
+            yield np.concatenate([np.zeros(6), [env.gripper_cmd]])
 
 
 def make_env(

@@ -160,6 +160,15 @@ class Task:
         """Scripted expert using privileged state; yields one action per control step."""
         raise NotImplementedError
 
+    def replan_phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action] | None:
+        """The expert's next phase chosen from the current state alone, or None if the task has none.
+
+        script() is closed-loop only within a phase: after a drop it carries on carrying an empty
+        gripper. A task that implements this lets the re-planning expert (DAgger's labeller) choose
+        again after every phase, so its labels on a policy's off-script states are recoveries.
+        """
+        return None
+
     # ---- helpers ----------------------------------------------------------------------------
     def body_pos(self, name: str) -> Vec:
         """World position of a body."""
@@ -330,6 +339,14 @@ def set_down(
         if float(obj_pos()[2]) - half_z < floor + 0.003:
             break
         yield move_action(env, tcp_for(floor - 0.006), 1.0, speed=0.02, noise=noise)
+
+
+def guarded(actions: Iterator[Action], ok: Callable[[], bool]) -> Iterator[Action]:
+    """Yield from actions while ok() holds (checked before each step); stop at the first False."""
+    for a in actions:
+        if not ok():
+            return
+        yield a
 
 
 def hold(

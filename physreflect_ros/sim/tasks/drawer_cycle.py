@@ -17,6 +17,7 @@ from physreflect_ros.sim.tasks.base import (
     fmt,
     free_box,
     goto,
+    guarded,
     hold,
     open_box,
     set_down,
@@ -190,3 +191,58 @@ class DrawerCycle(Task):
         yield from goto(env, env.physics.tcp_pos() + np.array([-0.03, 0, 0.12]), 0.0, tol=0.01, noise=noise)
         while True:
             yield from hold(env, 0.0, 1, noise=noise)
+
+    def replan_phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+        """Next phase from the state: open the drawer, (re-)grasp the object, place it, release, close."""
+        return self._phase(env, noise)
+
+    def _phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+        up = np.array([0, 0, 0.08])
+        obj = lambda dz: self.body_pos("object") + np.array([0, 0, dz])  # noqa: E731
+        place = lambda dz: self.body_pos("drawer") + np.array([0.08, 0, dz])  # noqa: E731
+        held = lambda: self.pinched("object")  # noqa: E731
+        if self._inside():
+            if self.pad_touch("object"):
+                yield from hold(env, 0.0, 4, noise=noise)
+                yield from goto(env, lambda: place(0.2), 0.0, tol=0.01, noise=noise)
+            elif self.opening() >= 0.01:
+                yield from goto(env, lambda: self.handle_point() + up, 0.0, tol=0.01, noise=noise)
+                yield from goto(env, self.handle_point, 0.0, tol=0.004, speed=0.03, noise=noise)
+                yield from hold(env, 1.0, 3, noise=noise)
+                closed = self.front + HANDLE_LOCAL + np.array([0.01, 0, 0])
+                yield from goto(env, closed, 1.0, tol=0.006, speed=0.03, max_steps=30, noise=noise)
+                yield from hold(env, 0.0, 3, noise=noise)
+                yield from goto(env, env.physics.tcp_pos() + np.array([-0.03, 0, 0.12]), 0.0, tol=0.01, noise=noise)
+            else:
+                yield from hold(env, 0.0, 1, noise=noise)
+        elif self.opening() < OPEN_ENOUGH and not held():
+            # drawer (still or again) closed: grasp the handle and pull it open
+            yield from goto(env, lambda: self.handle_point() + up, 0.0, tol=0.01, noise=noise)
+            yield from goto(env, self.handle_point, 0.0, tol=0.004, speed=0.03, noise=noise)
+            yield from hold(env, 1.0, 4, noise=noise)
+            pulled = self.front + HANDLE_LOCAL - np.array([TRAVEL - 0.005, 0, 0])
+            yield from goto(env, pulled, 1.0, tol=0.006, speed=0.03, max_steps=30, noise=noise)
+            yield from hold(env, 0.0, 3, noise=noise)
+            yield from goto(env, env.physics.tcp_pos() + np.array([-0.02, 0, 0.1]), 0.0, tol=0.01, noise=noise)
+        elif held():
+            # carry over the drawer and set the object down on its floor (abandoned on a drop)
+            tcp = env.physics.tcp_pos()
+            yield from guarded(goto(env, np.array([tcp[0], tcp[1], max(tcp[2], 0.16)]), 1.0, tol=0.01, noise=noise),
+                               held)
+            yield from guarded(goto(env, lambda: place(0.17), 1.0, tol=0.01, noise=noise), held)
+            yield from guarded(
+                set_down(env, lambda: self.body_pos("object"), float(self.obj_half[2]), lambda: place(DRAWER_FLOOR),
+                         noise=noise),
+                held,
+            )
+            if held():
+                yield from hold(env, 0.0, 4, noise=noise)
+                yield from goto(env, lambda: place(0.2), 0.0, tol=0.01, noise=noise)
+        else:
+            # (re-)grasp wherever the object is: open and rise above it first, then descend and pinch
+            yield from goto(env, lambda: obj(0.12), 0.0, tol=0.01, noise=noise)
+            yield from goto(env, lambda: obj(0.0), 0.0, tol=0.004, speed=0.03, noise=noise)
+            yield from hold(env, 1.0, 4, noise=noise)
+            yield from guarded(
+                goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.14]), 1.0, tol=0.01, noise=noise), held
+            )

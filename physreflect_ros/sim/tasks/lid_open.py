@@ -8,7 +8,19 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from physreflect_ros.sim.physics import Physics, rpy_to_mat
-from physreflect_ros.sim.tasks.base import COLORS, Action, ExpertNoise, Task, box, fmt, free_box, goto, hold, open_box
+from physreflect_ros.sim.tasks.base import (
+    COLORS,
+    Action,
+    ExpertNoise,
+    Task,
+    box,
+    fmt,
+    free_box,
+    goto,
+    guarded,
+    hold,
+    open_box,
+)
 
 if TYPE_CHECKING:
     from physreflect_ros.sim.env import Env
@@ -110,6 +122,10 @@ class LidOpen(Task):
         p = self.body_pos("object")
         return bool(np.linalg.norm(p[:2] - self.goal[:2]) < 0.035 and p[2] < self.obj_half[2] + 0.01)
 
+    def _in_box(self) -> bool:
+        rel = self.body_pos("object") - self.center
+        return bool(abs(rel[0]) < BOX_HALF[0] + WALL and abs(rel[1]) < BOX_HALF[1] + WALL and rel[2] < HEIGHT)
+
     def stage_done(self, k: int) -> bool:
         """open: > 1.2 rad; grasp: object pinched and lifted; retrieve: on the mark, released; close: < 0.06 rad."""
         if k == 0:
@@ -180,3 +196,57 @@ class LidOpen(Task):
         yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.1]), 0.0, tol=0.01, noise=noise)
         while True:
             yield from hold(env, 0.0, 1, noise=noise)
+
+    def replan_phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+        """Next phase from the state: open the lid, (re-)grasp the object, carry it, release, close the lid."""
+        return self._phase(env, noise)
+
+    def _phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+        up = np.array([0, 0, 0.08])
+        obj = lambda dz: self.body_pos("object") + np.array([0, 0, dz])  # noqa: E731
+        held = lambda: self.pinched("object")  # noqa: E731
+        if self._at_goal():
+            if self.pad_touch("object"):
+                # resting on the mark, still in the fingers: let go and rise
+                yield from hold(env, 0.0, 4, noise=noise)
+                yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.12]), 0.0, tol=0.01, noise=noise)
+            elif self.angle() >= 0.06:
+                yield from goto(env, lambda: self.fin_point() + up, 0.0, tol=0.01, noise=noise)
+                yield from goto(env, self.fin_point, 0.0, tol=0.005, speed=0.03, noise=noise)
+                yield from hold(env, 1.0, 3, noise=noise)
+                yield from self._arc(env, self.angle() - 0.1, -0.05, 16, noise)
+                yield from hold(env, 0.0, 3, noise=noise)
+                yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.1]), 0.0, tol=0.01, noise=noise)
+            else:
+                yield from hold(env, 0.0, 1, noise=noise)
+        elif held() and self.angle() > 1.0:
+            # carry to the mark (abandoned the moment the object leaves the fingers), set it down
+            tcp = env.physics.tcp_pos()
+            # lift clear of the box walls first (the script lifts 14 cm from the grasp, to ~0.22 m)
+            yield from guarded(goto(env, np.array([tcp[0], tcp[1], max(tcp[2], 0.22)]), 1.0, tol=0.01, noise=noise),
+                               held)
+            yield from guarded(goto(env, self.goal + np.array([0, 0, 0.15]), 1.0, tol=0.01, noise=noise), held)
+            yield from guarded(
+                goto(env, self.goal + np.array([0, 0, 0.012 + 2 * self.obj_half[2] - 0.02]), 1.0, tol=0.006,
+                     speed=0.025, noise=noise),
+                held,
+            )
+            if held():
+                yield from hold(env, 0.0, 4, noise=noise)
+                yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.12]), 0.0, tol=0.01, noise=noise)
+        elif self.angle() < 1.2 and self._in_box():
+            # lid (still or again) closed over the object: pinch the fin and swing it open
+            yield from goto(env, lambda: self.fin_point() + up, 0.0, tol=0.01, noise=noise)
+            yield from goto(env, self.fin_point, 0.0, tol=0.004, speed=0.03, noise=noise)
+            yield from hold(env, 1.0, 3, noise=noise)
+            yield from self._arc(env, self.angle() + 0.1, OPEN_STOP - 0.05, 16, noise)
+            yield from hold(env, 0.0, 3, noise=noise)
+            yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.1]), 0.0, tol=0.01, noise=noise)
+        else:
+            # (re-)grasp wherever the object is: open and rise above it first, then descend and pinch
+            yield from goto(env, lambda: obj(0.2), 0.0, tol=0.01, noise=noise)
+            yield from goto(env, lambda: obj(0.01), 0.0, tol=0.004, speed=0.03, noise=noise)
+            yield from hold(env, 1.0, 4, noise=noise)
+            yield from guarded(
+                goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.14]), 1.0, tol=0.01, noise=noise), held
+            )
