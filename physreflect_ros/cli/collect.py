@@ -126,7 +126,8 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--task", default="all", help=f"one of {', '.join(TASK_IDS)}, several joined by commas, or 'all' (default)")
+    p.add_argument("--task", default="all",
+                   help=f"one of {', '.join(TASK_IDS)}, several joined by commas, or 'all' (default)")
     p.add_argument(
         "--kind", choices=("hq", "mix", "dart", "dagger"), default="hq",
         help="hq: expert only; mix: expert + noisy (+ policy); dart: expert labels executed with noise; "

@@ -46,7 +46,8 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--task", default="all", help=f"one of {', '.join(TASK_IDS)}, several joined by commas, or 'all' (default)")
+    p.add_argument("--task", default="all",
+                   help=f"one of {', '.join(TASK_IDS)}, several joined by commas, or 'all' (default)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task (default 10)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--disturb", choices=LEVEL_NAMES, default="none",
