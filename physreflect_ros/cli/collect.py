@@ -13,7 +13,9 @@ the graph records. One bag folder per task: OUT/<task>/ (rosbag2 MCAP + metadata
               the deviations a cloned policy makes (`train phase1 --dart DIR`)
   --kind dagger --policy MODEL_DIR: the policy acts on a fraction 1 - beta of the steps, the clean
               expert on the rest, and the expert's action is recorded as commanded at every step:
-              expert labels on the states the policy visits (DAgger); train with --dart DIR as well
+              expert labels on the states the policy visits (DAgger); train with --dart DIR as well.
+              The labeller re-plans from the state (sim.env.Expert(replan=True)) on drawer_cycle and
+              lid_open, so it labels recoveries after a drop; the other tasks use their script
 
 Seeds: episode e of task T uses sim seed SeedSequence([seed, crc32(T), e, kind code]) (kind code 0
 for hq, 1 for mix), so hq and mix never share a scene and every episode is reproducible alone.
