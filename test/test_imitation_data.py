@@ -65,6 +65,24 @@ def test_dagger_mixes_policy_steps_and_labels_every_step(tmp_path: Path) -> None
         run_episode("part_assembly", 3, source="dagger", max_steps=2)
 
 
+def test_dagger_labels_come_from_the_replanning_expert() -> None:
+    """On lid_open the DAgger labeller is Expert(replan=True): with beta 1 (the expert executes every
+    step) the episode is the re-planning expert's own, step for step, and it succeeds."""
+    from physreflect_ros.sim import make_env
+
+    ctrl = load_controller(Path("models"), ExecutionConfig(variant="base"))
+    recs: list[dict] = []
+    res = run_episode("lid_open", 5, source="dagger", controller=ctrl, dagger_beta=1.0, record_sim_state=False,
+                      sink=lambda t, n, p, st: recs.append(p))
+    env = make_env("lid_open", 5)
+    env.reset()
+    expert = env.expert(rng=np.random.default_rng(5), replan=True)
+    for r in recs:
+        np.testing.assert_allclose(r["commanded_actions"][:7], np.float32(expert.act(env)), atol=1e-6)
+        env.step(np.asarray(r["actions"][:7], dtype=np.float64))
+    assert res.success and len(recs) == env.step_count
+
+
 def test_dataset_labels_come_from_commanded_actions(tmp_path: Path) -> None:
     out = tmp_path / "dart"
     assert main(["collect", "--task", "part_assembly", "--kind", "dart", "--episodes", "1", "--out", str(out),
