@@ -349,6 +349,23 @@ def guarded(actions: Iterator[Action], ok: Callable[[], bool]) -> Iterator[Actio
         yield a
 
 
+def pick(
+    env: Env,
+    obj_pos: Callable[[], Vec],
+    above: float,
+    dz: float,
+    *,
+    noise: ExpertNoise | None = None,
+    ok: Callable[[], bool] = lambda: True,
+) -> Iterator[Action]:
+    """Approach `above` m over the object with the gripper open, descend to dz over its centre,
+    close, and lift 14 cm (the lift abandoned once ok() fails, e.g. the object is not pinched)."""
+    yield from goto(env, lambda: obj_pos() + np.array([0, 0, above]), 0.0, tol=0.01, noise=noise)
+    yield from goto(env, lambda: obj_pos() + np.array([0, 0, dz]), 0.0, tol=0.004, speed=0.03, noise=noise)
+    yield from hold(env, 1.0, 4, noise=noise)
+    yield from guarded(goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.14]), 1.0, tol=0.01, noise=noise), ok)
+
+
 def hold(
     env: Env, grip: float, n: int, *, target: Vec | None = None, yaw: float = 0.0, noise: ExpertNoise | None = None
 ) -> Iterator[Action]:

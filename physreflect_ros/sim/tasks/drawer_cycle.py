@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -20,6 +20,7 @@ from physreflect_ros.sim.tasks.base import (
     guarded,
     hold,
     open_box,
+    pick,
     set_down,
 )
 
@@ -160,35 +161,48 @@ class DrawerCycle(Task):
             "drawer_opening": self.opening(),
         }
 
-    def script(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
-        """Grasp handle, pull, release; pick object, drop in drawer; grasp handle, push, release."""
+    def _stroke(
+        self, env: Env, noise: ExpertNoise, target: np.ndarray, n_pinch: int, rise: np.ndarray
+    ) -> Iterator[Action]:
+        # grasp the handle from above, slide the drawer to target, let go and back off by rise
         up = np.array([0, 0, 0.08])
         yield from goto(env, lambda: self.handle_point() + up, 0.0, tol=0.01, noise=noise)
         yield from goto(env, self.handle_point, 0.0, tol=0.004, speed=0.03, noise=noise)
-        yield from hold(env, 1.0, 4, noise=noise)
+        yield from hold(env, 1.0, n_pinch, noise=noise)
+        yield from goto(env, target, 1.0, tol=0.006, speed=0.03, max_steps=30, noise=noise)
+        yield from hold(env, 0.0, 3, noise=noise)
+        yield from goto(env, env.physics.tcp_pos() + rise, 0.0, tol=0.01, noise=noise)
+
+    def _open(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
         pulled = self.front + HANDLE_LOCAL - np.array([TRAVEL - 0.005, 0, 0])
-        yield from goto(env, pulled, 1.0, tol=0.006, speed=0.03, max_steps=30, noise=noise)
-        yield from hold(env, 0.0, 3, noise=noise)
-        yield from goto(env, env.physics.tcp_pos() + np.array([-0.02, 0, 0.1]), 0.0, tol=0.01, noise=noise)
-        obj = lambda dz: self.body_pos("object") + np.array([0, 0, dz])  # noqa: E731
-        yield from goto(env, lambda: obj(0.12), 0.0, tol=0.01, noise=noise)
-        yield from goto(env, lambda: obj(0.0), 0.0, tol=0.004, speed=0.03, noise=noise)
-        yield from hold(env, 1.0, 4, noise=noise)
-        yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.14]), 1.0, tol=0.01, noise=noise)
-        place = lambda dz: self.body_pos("drawer") + np.array([0.08, 0, dz])  # noqa: E731
-        yield from goto(env, lambda: place(0.17), 1.0, tol=0.01, noise=noise)
-        # rest the object on the drawer floor (DRAWER_FLOOR above the drawer body) and let go there
-        yield from set_down(env, lambda: self.body_pos("object"), float(self.obj_half[2]), lambda: place(DRAWER_FLOOR),
-                            noise=noise)
-        yield from hold(env, 0.0, 4, noise=noise)
-        yield from goto(env, lambda: place(0.2), 0.0, tol=0.01, noise=noise)
-        yield from goto(env, lambda: self.handle_point() + up, 0.0, tol=0.01, noise=noise)
-        yield from goto(env, self.handle_point, 0.0, tol=0.004, speed=0.03, noise=noise)
-        yield from hold(env, 1.0, 3, noise=noise)
+        yield from self._stroke(env, noise, pulled, 4, np.array([-0.02, 0, 0.1]))
+
+    def _close(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
         closed = self.front + HANDLE_LOCAL + np.array([0.01, 0, 0])
-        yield from goto(env, closed, 1.0, tol=0.006, speed=0.03, max_steps=30, noise=noise)
-        yield from hold(env, 0.0, 3, noise=noise)
-        yield from goto(env, env.physics.tcp_pos() + np.array([-0.03, 0, 0.12]), 0.0, tol=0.01, noise=noise)
+        yield from self._stroke(env, noise, closed, 3, np.array([-0.03, 0, 0.12]))
+
+    def _place(self, dz: float) -> np.ndarray:
+        return self.body_pos("drawer") + np.array([0.08, 0, dz])
+
+    def _place_inside(self, env: Env, noise: ExpertNoise, ok: Callable[[], bool] = lambda: True) -> Iterator[Action]:
+        # carry over the drawer, rest the object on its floor (DRAWER_FLOOR above the drawer body) and
+        # let go there; the carry is abandoned once ok() fails (a drop)
+        yield from guarded(goto(env, lambda: self._place(0.17), 1.0, tol=0.01, noise=noise), ok)
+        yield from guarded(
+            set_down(env, lambda: self.body_pos("object"), float(self.obj_half[2]),
+                     lambda: self._place(DRAWER_FLOOR), noise=noise),
+            ok,
+        )
+        if ok():
+            yield from hold(env, 0.0, 4, noise=noise)
+            yield from goto(env, lambda: self._place(0.2), 0.0, tol=0.01, noise=noise)
+
+    def script(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+        """Grasp handle, pull, release; pick object, drop in drawer; grasp handle, push, release."""
+        yield from self._open(env, noise)
+        yield from pick(env, lambda: self.body_pos("object"), 0.12, 0.0, noise=noise)
+        yield from self._place_inside(env, noise)
+        yield from self._close(env, noise)
         while True:
             yield from hold(env, 0.0, 1, noise=noise)
 
@@ -197,52 +211,24 @@ class DrawerCycle(Task):
         return self._phase(env, noise)
 
     def _phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
-        up = np.array([0, 0, 0.08])
-        obj = lambda dz: self.body_pos("object") + np.array([0, 0, dz])  # noqa: E731
-        place = lambda dz: self.body_pos("drawer") + np.array([0.08, 0, dz])  # noqa: E731
         held = lambda: self.pinched("object")  # noqa: E731
         if self._inside():
             if self.pad_touch("object"):
                 yield from hold(env, 0.0, 4, noise=noise)
-                yield from goto(env, lambda: place(0.2), 0.0, tol=0.01, noise=noise)
+                yield from goto(env, lambda: self._place(0.2), 0.0, tol=0.01, noise=noise)
             elif self.opening() >= 0.01:
-                yield from goto(env, lambda: self.handle_point() + up, 0.0, tol=0.01, noise=noise)
-                yield from goto(env, self.handle_point, 0.0, tol=0.004, speed=0.03, noise=noise)
-                yield from hold(env, 1.0, 3, noise=noise)
-                closed = self.front + HANDLE_LOCAL + np.array([0.01, 0, 0])
-                yield from goto(env, closed, 1.0, tol=0.006, speed=0.03, max_steps=30, noise=noise)
-                yield from hold(env, 0.0, 3, noise=noise)
-                yield from goto(env, env.physics.tcp_pos() + np.array([-0.03, 0, 0.12]), 0.0, tol=0.01, noise=noise)
+                yield from self._close(env, noise)
             else:
                 yield from hold(env, 0.0, 1, noise=noise)
         elif self.opening() < OPEN_ENOUGH and not held():
             # drawer (still or again) closed: grasp the handle and pull it open
-            yield from goto(env, lambda: self.handle_point() + up, 0.0, tol=0.01, noise=noise)
-            yield from goto(env, self.handle_point, 0.0, tol=0.004, speed=0.03, noise=noise)
-            yield from hold(env, 1.0, 4, noise=noise)
-            pulled = self.front + HANDLE_LOCAL - np.array([TRAVEL - 0.005, 0, 0])
-            yield from goto(env, pulled, 1.0, tol=0.006, speed=0.03, max_steps=30, noise=noise)
-            yield from hold(env, 0.0, 3, noise=noise)
-            yield from goto(env, env.physics.tcp_pos() + np.array([-0.02, 0, 0.1]), 0.0, tol=0.01, noise=noise)
+            yield from self._open(env, noise)
         elif held():
-            # carry over the drawer and set the object down on its floor (abandoned on a drop)
             tcp = env.physics.tcp_pos()
+            # up first (the script lifts 14 cm from the grasp), so the carry clears the drawer's walls
             yield from guarded(goto(env, np.array([tcp[0], tcp[1], max(tcp[2], 0.16)]), 1.0, tol=0.01, noise=noise),
                                held)
-            yield from guarded(goto(env, lambda: place(0.17), 1.0, tol=0.01, noise=noise), held)
-            yield from guarded(
-                set_down(env, lambda: self.body_pos("object"), float(self.obj_half[2]), lambda: place(DRAWER_FLOOR),
-                         noise=noise),
-                held,
-            )
-            if held():
-                yield from hold(env, 0.0, 4, noise=noise)
-                yield from goto(env, lambda: place(0.2), 0.0, tol=0.01, noise=noise)
+            yield from self._place_inside(env, noise, held)
         else:
             # (re-)grasp wherever the object is: open and rise above it first, then descend and pinch
-            yield from goto(env, lambda: obj(0.12), 0.0, tol=0.01, noise=noise)
-            yield from goto(env, lambda: obj(0.0), 0.0, tol=0.004, speed=0.03, noise=noise)
-            yield from hold(env, 1.0, 4, noise=noise)
-            yield from guarded(
-                goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.14]), 1.0, tol=0.01, noise=noise), held
-            )
+            yield from pick(env, lambda: self.body_pos("object"), 0.12, 0.0, noise=noise, ok=held)

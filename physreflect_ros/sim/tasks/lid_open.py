@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -20,6 +20,7 @@ from physreflect_ros.sim.tasks.base import (
     guarded,
     hold,
     open_box,
+    pick,
 )
 
 if TYPE_CHECKING:
@@ -163,37 +164,37 @@ class LidOpen(Task):
         for a in np.linspace(a0, a1, n):
             yield from goto(env, self.fin_point(float(a)), 1.0, tol=0.008, max_steps=3, speed=0.04, noise=noise)
 
+    def _swing(
+        self, env: Env, noise: ExpertNoise, start: Callable[[], float], end: float, pinch_tol: float,
+        *, track: bool = True,
+    ) -> Iterator[Action]:
+        # pinch the fin from above, swing the lid along its arc from start() to end, let go and rise;
+        # track=False aims the approach at where the fin was when it began, as the script's opening
+        # always did (the fin moves by ~1e-9 m meanwhile, and the recorded data came from that)
+        up = np.array([0, 0, 0.08])
+        approach = (lambda: self.fin_point() + up) if track else self.fin_point() + up
+        yield from goto(env, approach, 0.0, tol=0.01, noise=noise)
+        yield from goto(env, self.fin_point, 0.0, tol=pinch_tol, speed=0.03, noise=noise)
+        yield from hold(env, 1.0, 3, noise=noise)
+        yield from self._arc(env, start(), end, 16, noise)
+        yield from hold(env, 0.0, 3, noise=noise)
+        yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.1]), 0.0, tol=0.01, noise=noise)
+
+    def _place_on_mark(self, env: Env, noise: ExpertNoise, ok: Callable[[], bool] = lambda: True) -> Iterator[Action]:
+        # carry over the mark, lower, let go and rise; the carry is abandoned once ok() fails (a drop)
+        yield from guarded(goto(env, self.goal + np.array([0, 0, 0.15]), 1.0, tol=0.01, noise=noise), ok)
+        low = self.goal + np.array([0, 0, 0.012 + 2 * self.obj_half[2] - 0.02])
+        yield from guarded(goto(env, low, 1.0, tol=0.006, speed=0.025, noise=noise), ok)
+        if ok():
+            yield from hold(env, 0.0, 4, noise=noise)
+            yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.12]), 0.0, tol=0.01, noise=noise)
+
     def script(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
         """Pinch fin, swing lid open along its arc, release; pick object onto mark; pinch fin, swing closed."""
-        up = np.array([0, 0, 0.08])
-        yield from goto(env, self.fin_point() + up, 0.0, tol=0.01, noise=noise)
-        yield from goto(env, self.fin_point, 0.0, tol=0.004, speed=0.03, noise=noise)
-        yield from hold(env, 1.0, 3, noise=noise)
-        yield from self._arc(env, 0.1, OPEN_STOP - 0.05, 16, noise)
-        yield from hold(env, 0.0, 3, noise=noise)
-        yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.1]), 0.0, tol=0.01, noise=noise)
-        obj = lambda dz: self.body_pos("object") + np.array([0, 0, dz])  # noqa: E731
-        yield from goto(env, lambda: obj(0.2), 0.0, tol=0.01, noise=noise)
-        yield from goto(env, lambda: obj(0.01), 0.0, tol=0.004, speed=0.03, noise=noise)
-        yield from hold(env, 1.0, 4, noise=noise)
-        yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.14]), 1.0, tol=0.01, noise=noise)
-        yield from goto(env, self.goal + np.array([0, 0, 0.15]), 1.0, tol=0.01, noise=noise)
-        yield from goto(
-            env,
-            self.goal + np.array([0, 0, 0.012 + 2 * self.obj_half[2] - 0.02]),
-            1.0,
-            tol=0.006,
-            speed=0.025,
-            noise=noise,
-        )
-        yield from hold(env, 0.0, 4, noise=noise)
-        yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.12]), 0.0, tol=0.01, noise=noise)
-        yield from goto(env, lambda: self.fin_point() + up, 0.0, tol=0.01, noise=noise)
-        yield from goto(env, self.fin_point, 0.0, tol=0.005, speed=0.03, noise=noise)
-        yield from hold(env, 1.0, 3, noise=noise)
-        yield from self._arc(env, self.angle() - 0.1, -0.05, 16, noise)
-        yield from hold(env, 0.0, 3, noise=noise)
-        yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.1]), 0.0, tol=0.01, noise=noise)
+        yield from self._swing(env, noise, lambda: 0.1, OPEN_STOP - 0.05, 0.004, track=False)
+        yield from pick(env, lambda: self.body_pos("object"), 0.2, 0.01, noise=noise)
+        yield from self._place_on_mark(env, noise)
+        yield from self._swing(env, noise, lambda: self.angle() - 0.1, -0.05, 0.005)
         while True:
             yield from hold(env, 0.0, 1, noise=noise)
 
@@ -202,8 +203,6 @@ class LidOpen(Task):
         return self._phase(env, noise)
 
     def _phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
-        up = np.array([0, 0, 0.08])
-        obj = lambda dz: self.body_pos("object") + np.array([0, 0, dz])  # noqa: E731
         held = lambda: self.pinched("object")  # noqa: E731
         if self._at_goal():
             if self.pad_touch("object"):
@@ -211,42 +210,18 @@ class LidOpen(Task):
                 yield from hold(env, 0.0, 4, noise=noise)
                 yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.12]), 0.0, tol=0.01, noise=noise)
             elif self.angle() >= 0.06:
-                yield from goto(env, lambda: self.fin_point() + up, 0.0, tol=0.01, noise=noise)
-                yield from goto(env, self.fin_point, 0.0, tol=0.005, speed=0.03, noise=noise)
-                yield from hold(env, 1.0, 3, noise=noise)
-                yield from self._arc(env, self.angle() - 0.1, -0.05, 16, noise)
-                yield from hold(env, 0.0, 3, noise=noise)
-                yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.1]), 0.0, tol=0.01, noise=noise)
+                yield from self._swing(env, noise, lambda: self.angle() - 0.1, -0.05, 0.005)
             else:
                 yield from hold(env, 0.0, 1, noise=noise)
         elif held() and self.angle() > 1.0:
-            # carry to the mark (abandoned the moment the object leaves the fingers), set it down
             tcp = env.physics.tcp_pos()
             # lift clear of the box walls first (the script lifts 14 cm from the grasp, to ~0.22 m)
             yield from guarded(goto(env, np.array([tcp[0], tcp[1], max(tcp[2], 0.22)]), 1.0, tol=0.01, noise=noise),
                                held)
-            yield from guarded(goto(env, self.goal + np.array([0, 0, 0.15]), 1.0, tol=0.01, noise=noise), held)
-            yield from guarded(
-                goto(env, self.goal + np.array([0, 0, 0.012 + 2 * self.obj_half[2] - 0.02]), 1.0, tol=0.006,
-                     speed=0.025, noise=noise),
-                held,
-            )
-            if held():
-                yield from hold(env, 0.0, 4, noise=noise)
-                yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.12]), 0.0, tol=0.01, noise=noise)
+            yield from self._place_on_mark(env, noise, held)
         elif self.angle() < 1.2 and self._in_box():
-            # lid (still or again) closed over the object: pinch the fin and swing it open
-            yield from goto(env, lambda: self.fin_point() + up, 0.0, tol=0.01, noise=noise)
-            yield from goto(env, self.fin_point, 0.0, tol=0.004, speed=0.03, noise=noise)
-            yield from hold(env, 1.0, 3, noise=noise)
-            yield from self._arc(env, self.angle() + 0.1, OPEN_STOP - 0.05, 16, noise)
-            yield from hold(env, 0.0, 3, noise=noise)
-            yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.1]), 0.0, tol=0.01, noise=noise)
+            # lid (still or again) closed over the object: swing it open from where it is
+            yield from self._swing(env, noise, lambda: self.angle() + 0.1, OPEN_STOP - 0.05, 0.004)
         else:
             # (re-)grasp wherever the object is: open and rise above it first, then descend and pinch
-            yield from goto(env, lambda: obj(0.2), 0.0, tol=0.01, noise=noise)
-            yield from goto(env, lambda: obj(0.01), 0.0, tol=0.004, speed=0.03, noise=noise)
-            yield from hold(env, 1.0, 4, noise=noise)
-            yield from guarded(
-                goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.14]), 1.0, tol=0.01, noise=noise), held
-            )
+            yield from pick(env, lambda: self.body_pos("object"), 0.2, 0.01, noise=noise, ok=held)
