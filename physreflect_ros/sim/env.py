@@ -60,9 +60,7 @@ class Env:
         disturbances: dist.DisturbanceConfig | str | None = None,
         mjcf_path: str | os.PathLike[str] | None = None,
     ) -> None:
-        if task not in TASKS:
-            msg = f"unknown task {task!r}; known: {sorted(TASKS)}"
-            raise ConfigError(msg)
+        _check_task(task)
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
             msg = f"seed must be an int, got {type(seed).__name__}"
             raise ConfigError(msg)
@@ -424,9 +422,7 @@ class Expert:
     def __init__(
         self, task: str, noisy: bool = False, rng: np.random.Generator | None = None, replan: bool = False
     ) -> None:
-        if task not in TASKS:
-            msg = f"unknown task {task!r}; known: {sorted(TASKS)}"
-            raise ConfigError(msg)
+        _check_task(task)
         if noisy and rng is None:
             msg = "a noisy expert needs a numpy Generator (rng)"
             raise ConfigError(msg)
@@ -442,7 +438,7 @@ class Expert:
         key = (id(env), env.episode)
         if self._script is None or self._episode != key:
             noise = ExpertNoise(self.rng, 1.0 if self.noisy else 0.0)
-            if self.replan and env.task.replan_phase(env, noise) is not None:
+            if self.replan and replans(self.task_name):
                 self._script = _replanning(env, noise)
             else:
                 self._script = env.task.script(env, noise)
@@ -454,20 +450,24 @@ class Expert:
             return np.zeros(7)
 
 
-def replans(task: str) -> bool:
-    """Whether a task's expert can re-plan from any state (it implements Task.replan_phase)."""
+def _check_task(task: str) -> None:
+    # one message for Env, Expert and replans()
     if task not in TASKS:
         msg = f"unknown task {task!r}; known: {sorted(TASKS)}"
         raise ConfigError(msg)
+
+
+def replans(task: str) -> bool:
+    """Whether a task's expert can re-plan from any state (it implements Task.replan_phase)."""
+    _check_task(task)
     return TASKS[task].replan_phase is not Task.replan_phase
 
 
 def _replanning(env: Env, noise: ExpertNoise) -> Iterator[np.ndarray]:
     # endless: one phase after another, each chosen from the state the previous one left
     while True:
-        phase = env.task.replan_phase(env, noise)
         n = 0
-        for a in phase or ():
+        for a in env.task.replan_phase(env, noise) or ():  # never None here: only tasks that replan()
             n += 1
             yield a
         if n == 0:

@@ -208,9 +208,6 @@ class DrawerCycle(Task):
 
     def replan_phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
         """Next phase from the state: open the drawer, (re-)grasp the object, place it, release, close."""
-        return self._phase(env, noise)
-
-    def _phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
         held = lambda: self.pinched("object")  # noqa: E731
         if self._inside():
             if self.pad_touch("object"):

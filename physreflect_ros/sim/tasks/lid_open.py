@@ -200,9 +200,6 @@ class LidOpen(Task):
 
     def replan_phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
         """Next phase from the state: open the lid, (re-)grasp the object, carry it, release, close the lid."""
-        return self._phase(env, noise)
-
-    def _phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
         held = lambda: self.pinched("object")  # noqa: E731
         if self._at_goal():
             if self.pad_touch("object"):
