@@ -56,10 +56,9 @@ def task_list(name: str) -> list[str] | None:
     if name == "all":
         return list(TASK_IDS)
     names = [n.strip() for n in name.split(",")]
-    bad = [n for n in names if n not in TASK_IDS]
-    if bad or not names:
-        print(f"error: unknown task {', '.join(map(repr, bad)) or repr(name)}; known: {', '.join(TASK_IDS)} or all",
-              file=sys.stderr)
+    bad = [n for n in names if n not in TASK_IDS]  # "" splits to [""], so an empty name lands here too
+    if bad:
+        print(f"error: unknown task {', '.join(map(repr, bad))}; known: {', '.join(TASK_IDS)} or all", file=sys.stderr)
         return None
     if len(set(names)) != len(names):
         print(f"error: --task {name!r} names a task twice", file=sys.stderr)
