@@ -308,6 +308,7 @@ def concat(parts: Sequence[TransitionDataset]) -> TransitionDataset:
 # ---------------------------------------------------------------------------------------- config
 
 END_PADDINGS = ("none", "hold", "repeat")  # Phase1Config.policy_end_padding
+TASK_BALANCES = ("none", "task")  # Phase1Config.policy_task_balance
 
 
 @dataclass
@@ -368,6 +369,11 @@ class Phase1Config:
     # "hold" starts one at every step and pads past the last with a hold (zero motion, last gripper);
     # "repeat" pads with the last action itself (a task that ends mid-push keeps pushing)
     policy_end_padding: str = "none"
+    # how the policy's segment starts are drawn (stages a and c): "none", uniformly over all of them
+    # (each task weighs as much as its share of the data; the committed checkpoints before this key);
+    # "task", each task of the StateSpec's one-hot block 'task' equally often, so that adding data
+    # for some tasks (DAgger on two of five) does not thin out the others' share of the updates
+    policy_task_balance: str = "none"
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
     # per-dim divisor of the discrepancy before tau_delta's norms: "delta_std" (the training data's
@@ -432,6 +438,9 @@ class Phase1Config:
             raise ConfigError(msg)
         if self.policy_end_padding not in END_PADDINGS:
             msg = f"Phase1Config.policy_end_padding must be one of {END_PADDINGS}, got {self.policy_end_padding!r}"
+            raise ConfigError(msg)
+        if self.policy_task_balance not in TASK_BALANCES:
+            msg = f"Phase1Config.policy_task_balance must be one of {TASK_BALANCES}, got {self.policy_task_balance!r}"
             raise ConfigError(msg)
         if self.lr_decay not in ("none", "cosine"):
             msg = f"Phase1Config.lr_decay must be 'none' or 'cosine', got {self.lr_decay!r}"
@@ -525,6 +534,19 @@ class _Progress:
             self.bar.close()
 
 
+def task_balanced_cdf(states: np.ndarray, spec: StateSpec) -> np.ndarray:
+    """Cumulative draw probabilities over rows that draw every task (StateSpec block 'task') equally often."""
+    if "task" not in spec.blocks:
+        msg = "policy_task_balance: task needs a StateSpec block 'task' (one flag per task)"
+        raise ConfigError(msg)
+    flags = states[:, spec.block("task")]
+    # rows without a task flag (a layout with a task block but an untagged recording) are a group of their own
+    task = np.where(flags.max(axis=1) > 0.5, flags.argmax(axis=1), -1)
+    _, group, counts = np.unique(task, return_inverse=True, return_counts=True)
+    cdf = np.cumsum(1.0 / counts[group.reshape(-1)])
+    return cdf / cdf[-1]
+
+
 def train_phase1(
     config: Phase1Config,
     d_mix: TransitionDataset,
@@ -595,10 +617,14 @@ def train_phase1(
     # the policy's (data, segment starts, run ends) in the stages that train it, (a) and (c), computed
     # once: every batch of a stage draws from the same rows
     policy_rows: dict[str, tuple[TransitionDataset, np.ndarray, np.ndarray | None]] = {}
+    # with policy_task_balance: task, the cumulative draw probability of each stage's segment starts
+    policy_cdf: dict[str, np.ndarray] = {}
     for stage_name, d in (("joint", pol_data), ("align", hq_train)):
         ends = d.run_ends() if pad_end else None
         starts_d = d.padded_starts(config.horizon, ends) if pad_end else d.segment_starts(config.horizon)
         policy_rows[stage_name] = (d, starts_d, ends)
+        if config.policy_task_balance == "task" and starts_d.size:
+            policy_cdf[stage_name] = task_balanced_cdf(d.states[starts_d], spec)
     pol_starts = policy_rows["joint"][1]
     if pol_starts.size == 0:
         msg = f"the policy's data ({config.policy_data}) has no {config.horizon}-step segments"
@@ -740,7 +766,11 @@ def train_phase1(
                     loss = loss + config.lambda_inv * terms["inv"] + config.lambda_cyc * terms["cyc"]
                 if stage != "refine":
                     pdata, pstarts, pends = policy_rows[stage]
-                    seg_rows = pstarts[rng.integers(0, pstarts.size, size=bs)]
+                    if stage in policy_cdf:
+                        pick = np.searchsorted(policy_cdf[stage], rng.random(bs), side="right")
+                        seg_rows = pstarts[np.minimum(pick, pstarts.size - 1)]
+                    else:
+                        seg_rows = pstarts[rng.integers(0, pstarts.size, size=bs)]
                     if pends is not None:
                         s0, segs, iid = pdata.padded_label_segments(config.horizon, seg_rows, hold_keep, pends)
                     else:

@@ -15,7 +15,7 @@ from physreflect_ros.core.errors import CheckpointError, ConfigError, DatasetErr
 from physreflect_ros.core.evaluation import energy_auroc, evaluate_backbone
 from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.core.toy import ToyConfig, make_toy_dataset, toy_segments, toy_state_spec
-from physreflect_ros.core.training import Phase1Config, TransitionDataset, train_phase1
+from physreflect_ros.core.training import Phase1Config, TransitionDataset, task_balanced_cdf, train_phase1
 
 TOY = ToyConfig()
 
@@ -350,3 +350,56 @@ def test_end_padding_through_every_policy_stage(toy_data, tmp_path: Path) -> Non
         assert runs[pad].metrics["history"][0]["policy"] != pytest.approx(
             runs["none"].metrics["history"][0]["policy"], rel=1e-9
         )
+
+
+def _two_tasks(n_major: int, n_minor: int) -> tuple[TransitionDataset, StateSpec]:
+    """Episodes of 10 steps of two tasks (a one-hot 'task' block) that move x in opposite directions."""
+    eps = n_major + n_minor
+    rows = eps * 10
+    minor = np.repeat(np.arange(eps) >= n_major, 10)
+    step = np.tile(np.arange(10), eps)
+    states = np.stack([~minor, minor, step / 9.0], axis=1).astype(np.float32)
+    acts = np.zeros((rows, 7), dtype=np.float32)
+    acts[:, 0] = np.where(minor, -0.6, 0.6)
+    acts[:, 1:6] = np.random.default_rng(0).normal(0.0, 0.02, size=(rows, 5))
+    acts[:, 6] = 1.0
+    spec = StateSpec(("task.a", "task.b", "progress"), {"task": (0, 2), "progress": (2, 3)})
+    return TransitionDataset(states, acts, states.copy(), np.repeat(np.arange(eps), 10), step), spec
+
+
+def test_task_balanced_cdf_draws_every_task_equally() -> None:
+    """policy_task_balance: task draws each task's rows equally often, whatever their share of the data."""
+    spec = StateSpec(("task.a", "task.b", "task.c", "x"), {"task": (0, 3), "x": (3, 4)})
+    task = np.repeat([0, 1, 2], [800, 150, 50])
+    states = np.zeros((1000, 4), dtype=np.float32)
+    states[np.arange(1000), task] = 1.0
+    cdf = task_balanced_cdf(states, spec)
+    assert cdf.shape == (1000,) and np.all(np.diff(cdf) >= 0) and cdf[-1] == pytest.approx(1.0)
+    picks = np.searchsorted(cdf, np.random.default_rng(0).random(60_000), side="right")
+    share = np.bincount(task[picks], minlength=3) / picks.size
+    assert share == pytest.approx([1 / 3] * 3, abs=0.01)
+    # rows without a task flag are a group of their own
+    states[:100, :3] = 0.0
+    picks = np.searchsorted(task_balanced_cdf(states, spec), np.random.default_rng(1).random(60_000), side="right")
+    assert (picks < 100).mean() == pytest.approx(0.25, abs=0.01)
+    with pytest.raises(ConfigError, match="block 'task'"):
+        task_balanced_cdf(states, StateSpec(("a", "b", "c", "x")))
+    with pytest.raises(ConfigError, match="policy_task_balance"):
+        Phase1Config(policy_task_balance="uniform")
+    assert Phase1Config().policy_task_balance == "none"  # configs saved before the key trained so
+
+
+def test_task_balance_fits_the_minority_task() -> None:
+    """With one task at 3% of the data, balanced draws fit its motion; uniform draws barely see it."""
+    torch.set_num_threads(1)
+    data, spec = _two_tasks(97, 3)
+    errors = {}
+    for balance in ("none", "task"):
+        cfg = small_config(
+            epochs_joint=10, epochs_refine=0, epochs_align=0, max_steps_per_epoch=10, policy_data="hq",
+            policy_ema=0.0, holdout_fraction=0.0, n_components=2, batch_size=64, policy_task_balance=balance,
+        )
+        res = train_phase1(cfg, data, data, spec, None, progress=False)
+        seg = res.policy.sample(np.array([0.0, 1.0, 0.5]), "", k=200, horizon=4, rng=np.random.default_rng(0))
+        errors[balance] = float(np.abs(seg[:, :, 0].mean() - (-0.6)))
+    assert errors["task"] < 0.5 * errors["none"], errors
