@@ -52,6 +52,10 @@ phase1:
   # expert's shelf release state). hold: a segment starts at every step, padded past the end with a
   # hold (zero motion, last gripper command); models/README.md
   policy_end_padding: hold
+  # none: the policy's segments drawn uniformly, so each task weighs its share of the data. task:
+  # each task equally often; it fit every task's expert motion but starved the two long ones
+  # (drawer_cycle 1-6%, lid_open 13-24% on development episodes); models/README.md
+  policy_task_balance: none
   tau_e_quantile: 0.95        # tau_E = 95% quantile of held-out executed expert segment energies
   tau_delta_quantile: 0.95    # tau_delta = 95% quantile of held-out one-step discrepancy norms
   tau_delta_scale: delta_std  # discrepancies divided per dim by the state-delta std (normalized units)
