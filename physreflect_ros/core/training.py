@@ -373,6 +373,7 @@ class Phase1Config:
     # (each task weighs as much as its share of the data; the committed checkpoints before this key);
     # "task", each task of the StateSpec's one-hot block 'task' equally often, so that adding data
     # for some tasks (DAgger on two of five) does not thin out the others' share of the updates
+    # (measured: it fits every task, but the two long tasks fail closed-loop; models/README.md)
     policy_task_balance: str = "none"
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
