@@ -5,6 +5,8 @@ recorder:
     bag_path: ""
     # topics to record; [''] = every topic of the graph
     topics: [""]
+    # more topics to record, each 'name=pkg/msg/Type' or 'name=pkg/msg/Type@qos' (qos: sensor, reliable (the default), latched or command), e.g. a remapped bridge command topic
+    extra_topics: [""]
     # close and flush the open chunk at least this often (s): bounds a kill's loss [0.05, 10.0]
     flush_interval_s: 0.5
     # chunk compression (one of: zstd, lz4, none)

@@ -16,10 +16,9 @@ from rclpy.node import Node
 
 from physreflect_ros.monitor.aggregate import DECODED_TOPICS, MonitorState
 from physreflect_ros.msgconv import message_class
-from physreflect_ros.nodes.common import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, subscribe
+from physreflect_ros.nodes.common import QOS_BY_KIND, subscribe
 from physreflect_ros.nodes.recorder import GRAPH_TOPICS
 
-_QOS = {"sensor": SENSOR_QOS, "reliable": RELIABLE_QOS, "latched": LATCHED_QOS}
 RawSink = Callable[[str, str, bytes, int], None]  # topic, full type name, CDR bytes, log time ns
 
 
@@ -52,7 +51,8 @@ class MonitorNode(Node):
             self.types[topic] = typename
             self._subs.append(subscribe(
                 self, message_class(typename), topic.lstrip("/"),
-                lambda data, info, t=topic, ty=typename: self._on_raw(t, ty, data, info), _QOS[qos_kind], raw=True,
+                lambda data, info, t=topic, ty=typename: self._on_raw(t, ty, data, info), QOS_BY_KIND[qos_kind],
+                raw=True,
             ))
 
     def _on_raw(self, topic: str, typename: str, data: bytes, info: dict[str, Any]) -> None:

@@ -210,6 +210,8 @@ def stamp_now(node: Node) -> Any:
 
 # commands must not be displaced from a reader's history by a flood on the same topic
 COMMAND_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+# the QoS of a topic by its kind, as the recorder's and the monitor's topic tables name it
+QOS_BY_KIND = {"sensor": SENSOR_QOS, "reliable": RELIABLE_QOS, "latched": LATCHED_QOS, "command": COMMAND_QOS}
 
 
 class EarlyMessages:

@@ -5,6 +5,10 @@ topic, writes through the crash-safe BagWriter (chunks closed and flushed every 
 and counts per topic what the publisher sent (its publication sequence number; one publisher per
 topic in our graph) against what was written; metadata.yaml says both. Lifecycle node: the bag is
 opened in on_configure and finalized in on_cleanup/on_shutdown.
+
+The robot-command topics of trajectory_bridge (JointTrajectory, or PoseStamped targets, and the
+gripper command) are graph topics too: what the robot was told is part of the record. A bridge
+whose command topics are remapped, or any other topic, is added with `extra_topics`.
 """
 
 from __future__ import annotations
@@ -14,12 +18,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from physreflect_ros.bag.typestore import typestore
 from physreflect_ros.bag.writer import BagWriter, qos_profile
 from physreflect_ros.msgconv import message_class
 from physreflect_ros.nodes.common import (
-    LATCHED_QOS,
-    RELIABLE_QOS,
-    SENSOR_QOS,
+    QOS_BY_KIND,
     ManagedNode,
     Param,
     ParameterError,
@@ -27,6 +30,7 @@ from physreflect_ros.nodes.common import (
     run_node,
     subscribe,
 )
+from physreflect_ros.robot.contract import CARTESIAN_TOPIC, GRIPPER_TOPIC, TRAJECTORY_TOPIC
 
 # topic -> (type, qos) of everything the graph publishes
 GRAPH_TOPICS: dict[str, tuple[str, str]] = {
@@ -44,17 +48,42 @@ GRAPH_TOPICS: dict[str, tuple[str, str]] = {
     Topics.GUIDANCE: ("physreflect_msgs/msg/Guidance", "reliable"),
     Topics.EPISODE_STATUS: ("physreflect_msgs/msg/EpisodeStatus", "latched"),
     Topics.EPISODE_COMMAND: ("physreflect_msgs/msg/EpisodeCommand", "reliable"),
+    # trajectory_bridge -> the robot (its default topic names; no traffic without a bridge)
+    TRAJECTORY_TOPIC: ("trajectory_msgs/msg/JointTrajectory", "command"),
+    CARTESIAN_TOPIC: ("geometry_msgs/msg/PoseStamped", "command"),
+    GRIPPER_TOPIC: ("std_msgs/msg/Float64MultiArray", "command"),
 }
-_QOS = {"sensor": SENSOR_QOS, "reliable": RELIABLE_QOS, "latched": LATCHED_QOS}
 
 PARAMS = (
     Param("bag_path", "", "folder of the bag to create (must not exist); '' = bags/run_<time>"),
     Param("topics", [""], "topics to record; [''] = every topic of the graph"),
+    Param("extra_topics", [""], "more topics to record, each 'name=pkg/msg/Type' or 'name=pkg/msg/Type@qos' "
+          "(qos: sensor, reliable (the default), latched or command), e.g. a remapped bridge command topic"),
     Param("flush_interval_s", 0.5, "close and flush the open chunk at least this often (s): bounds a kill's loss",
           low=0.05, high=10.0),
     Param("compression", "zstd", "chunk compression", choices=("zstd", "lz4", "none")),
     Param("autostart", True, "configure and activate on start (no lifecycle manager needed)"),
 )
+
+
+def parse_extra_topic(entry: str) -> tuple[str, str, str]:
+    """'name=pkg/msg/Type[@qos]' -> (name, type, qos kind); ParameterError naming the entry if it is not."""
+    name, sep, rest = entry.partition("=")
+    typename, _, qos_kind = rest.partition("@")
+    name, typename, qos_kind = name.strip(), typename.strip(), qos_kind.strip() or "reliable"
+    where = f"recorder: parameter 'extra_topics' entry {entry!r}"
+    if not sep or not name or not typename:
+        raise ParameterError(f"{where} is not 'name=pkg/msg/Type' or 'name=pkg/msg/Type@qos'")
+    if qos_kind not in QOS_BY_KIND:
+        raise ParameterError(f"{where}: qos {qos_kind!r} is not one of {sorted(QOS_BY_KIND)}")
+    try:
+        message_class(typename)
+    except (ValueError, ImportError, AttributeError) as exc:
+        raise ParameterError(f"{where}: message type {typename!r} not found ({exc})") from exc
+    if typename not in typestore().fielddefs:
+        # the bag stores each topic's definition: a type rclpy has but the bag typestore lacks cannot be written
+        raise ParameterError(f"{where}: message type {typename!r} is not in the bag typestore (ROS 2 Jazzy + ours)")
+    return name, typename, qos_kind
 
 
 class Recorder(ManagedNode):
@@ -84,15 +113,19 @@ class Recorder(ManagedNode):
             if topic not in GRAPH_TOPICS:
                 raise ParameterError(f"recorder: parameter 'topics' names {topic!r}, not a graph topic: "
                                      f"{sorted(GRAPH_TOPICS)}")
-            typename, qos_kind = GRAPH_TOPICS[topic]
+        topics = {t: GRAPH_TOPICS[t] for t in wanted}
+        for entry in (e for e in self.params["extra_topics"] if e):
+            name, typename, qos_kind = parse_extra_topic(entry)
+            topics[name] = (typename, qos_kind)
+        for topic, (typename, qos_kind) in topics.items():
             full = self.resolve_topic_name(topic)
             self.writer.add_topic(full, typename, qos=qos_profile(
                 reliable=qos_kind != "sensor", transient_local=qos_kind == "latched"))
             self._subs.append(subscribe(self,
                 message_class(typename), topic,
-                lambda data, info, t=full: self._on_message(t, data, info), _QOS[qos_kind], raw=True,
+                lambda data, info, t=full: self._on_message(t, data, info), QOS_BY_KIND[qos_kind], raw=True,
             ))
-        self.get_logger().info(f"recording {len(wanted)} topics to {path}")
+        self.get_logger().info(f"recording {len(topics)} topics to {path}")
 
     def _on_message(self, topic: str, data: bytes, info: dict[str, Any]) -> None:
         writer = self.writer

@@ -55,7 +55,9 @@ def _rejections(log: Path) -> list[str]:
 def test_episode_through_the_bridge_to_the_simulated_arm(tmp_path: Path) -> None:
     steps = 12
     bag = tmp_path / "bag"
-    specs = graph_specs(task="drawer_cycle", variant="full", models_dir=MODELS, bag_path=bag, bridge="sim")
+    # extra_topics: the nodes' log too (rosout keeps its history for late, transient-local subscribers)
+    specs = graph_specs(task="drawer_cycle", variant="full", models_dir=MODELS, bag_path=bag, bridge="sim",
+                        overrides={"recorder": {"extra_topics": ["/rosout=rcl_interfaces/msg/Log@latched"]}})
     names = [s.name for s in specs]
     assert "trajectory_bridge" in names and "arm_driver" in names
     assert next(s for s in specs if s.name == "arm_driver").parameters["interface"] == "trajectory"
@@ -115,6 +117,15 @@ def test_episode_through_the_bridge_to_the_simulated_arm(tmp_path: Path) -> None
             assert 0.3 < np.linalg.norm(moved) / np.linalg.norm(cmd) < 1.2, (t, cmd, moved)
     cos = moved_total @ commanded_total / (np.linalg.norm(moved_total) * np.linalg.norm(commanded_total))
     assert np.linalg.norm(commanded_total) > 0.02 and cos > 0.95, (commanded_total, moved_total)
+    # the bag holds what the robot was told, message for message
+    recorded = _decode(bag, "/" + TRAJECTORY_TOPIC)
+    assert len(recorded) == len(trajectories)
+    for rec, traj in zip(recorded, trajectories, strict=True):
+        assert rec["joint_names"] == list(traj.joint_names)
+        assert np.allclose([p["positions"] for p in rec["points"]], [list(p.positions) for p in traj.points])
+    # and the extra topic: the recorder's own start-up line among the nodes' logs
+    logs = _decode(bag, "/rosout")
+    assert any(m["name"] == "recorder" and m["msg"].startswith("recording ") for m in logs), len(logs)
 
 
 class _FakeRobot:
