@@ -117,15 +117,22 @@ class Recorder(ManagedNode):
         for entry in (e for e in self.params["extra_topics"] if e):
             name, typename, qos_kind = parse_extra_topic(entry)
             topics[name] = (typename, qos_kind)
+        added: dict[str, str] = {}
         for topic, (typename, qos_kind) in topics.items():
             full = self.resolve_topic_name(topic)
+            # an extra entry may name a graph topic again ('/physreflect/x' and 'physreflect/x')
+            if full in added:
+                if added[full] != typename:
+                    raise ParameterError(f"recorder: {topic!r} is recorded already as {added[full]}, not {typename}")
+                continue
+            added[full] = typename
             self.writer.add_topic(full, typename, qos=qos_profile(
                 reliable=qos_kind != "sensor", transient_local=qos_kind == "latched"))
             self._subs.append(subscribe(self,
                 message_class(typename), topic,
                 lambda data, info, t=full: self._on_message(t, data, info), QOS_BY_KIND[qos_kind], raw=True,
             ))
-        self.get_logger().info(f"recording {len(topics)} topics to {path}")
+        self.get_logger().info(f"recording {len(added)} topics to {path}")
 
     def _on_message(self, topic: str, data: bytes, info: dict[str, Any]) -> None:
         writer = self.writer

@@ -55,9 +55,11 @@ def _rejections(log: Path) -> list[str]:
 def test_episode_through_the_bridge_to_the_simulated_arm(tmp_path: Path) -> None:
     steps = 12
     bag = tmp_path / "bag"
-    # extra_topics: the nodes' log too (rosout keeps its history for late, transient-local subscribers)
+    # extra_topics: the nodes' log too (rosout keeps its history for late, transient-local subscribers),
+    # and a graph topic named again, which is still recorded once
+    extra = ["/rosout=rcl_interfaces/msg/Log@latched", "/physreflect/transition=physreflect_msgs/msg/Transition"]
     specs = graph_specs(task="drawer_cycle", variant="full", models_dir=MODELS, bag_path=bag, bridge="sim",
-                        overrides={"recorder": {"extra_topics": ["/rosout=rcl_interfaces/msg/Log@latched"]}})
+                        overrides={"recorder": {"extra_topics": extra}})
     names = [s.name for s in specs]
     assert "trajectory_bridge" in names and "arm_driver" in names
     assert next(s for s in specs if s.name == "arm_driver").parameters["interface"] == "trajectory"
