@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
 import pytest
+import rclpy
 
 from physreflect_ros.nodes.common import QOS_BY_KIND, ParameterError
-from physreflect_ros.nodes.recorder import GRAPH_TOPICS, parse_extra_topic
+from physreflect_ros.nodes.recorder import GRAPH_TOPICS, Recorder, parse_extra_topic
 from physreflect_ros.robot.contract import CARTESIAN_TOPIC, GRIPPER_TOPIC, TRAJECTORY_TOPIC
+from physreflect_ros.rosenv import pick_domain_id
 
 
 def test_bridge_command_topics_are_recorded_by_default() -> None:
@@ -34,3 +40,37 @@ def test_bad_extra_topic_entries_are_named(entry: str, says: str) -> None:
     with pytest.raises(ParameterError, match="extra_topics") as err:
         parse_extra_topic(entry)
     assert repr(entry) in str(err.value) and says in str(err.value)
+
+
+
+@pytest.fixture
+def recorder(tmp_path: Path) -> Iterator[Recorder]:
+    """A Recorder in this process on a DDS domain of its own; not spun, so nothing autostarts."""
+    rclpy.init(domain_id=pick_domain_id(os.getpid() + 17))
+    node = Recorder()
+    node.params["bag_path"] = str(tmp_path / "bag")
+    try:
+        yield node
+    finally:
+        node.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def test_extra_topics_join_the_graph_topics_once(recorder: Recorder) -> None:
+    recorder.params["extra_topics"] = ["/rosout=rcl_interfaces/msg/Log@latched",
+                                       "/physreflect/transition=physreflect_msgs/msg/Transition"]
+    topics = recorder.recorded_topics()
+    assert topics["/rosout"] == ("/rosout", "rcl_interfaces/msg/Log", "latched")
+    assert topics["/" + TRAJECTORY_TOPIC][1:] == ("trajectory_msgs/msg/JointTrajectory", "command")
+    assert len(topics) == len(GRAPH_TOPICS) + 1  # the transition topic named again is recorded once
+
+
+def test_a_bad_topic_parameter_fails_setup_before_any_bag_exists(recorder: Recorder, tmp_path: Path) -> None:
+    recorder.params["extra_topics"] = ["/physreflect/transition=std_msgs/msg/String"]
+    with pytest.raises(ParameterError, match="recorded already as physreflect_msgs/msg/Transition"):
+        recorder.setup()
+    recorder.params["extra_topics"] = ["odd"]
+    with pytest.raises(ParameterError, match="'odd' is not"):
+        recorder.setup()
+    assert not (tmp_path / "bag").exists()

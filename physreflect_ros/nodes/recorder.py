@@ -102,37 +102,42 @@ class Recorder(ManagedNode):
         self.errors = 0
         super().__init__(node_name, PARAMS)
 
-    def setup(self) -> None:
-        """Open the bag (an existing path is an error: never overwrite a recording) and subscribe."""
-        path = self.params["bag_path"] or f"bags/run_{time.strftime('%Y%m%d_%H%M%S')}"
-        self.writer = BagWriter(
-            Path(path), flush_interval_s=self.params["flush_interval_s"], compression=self.params["compression"],
-        )
+    def recorded_topics(self) -> dict[str, tuple[str, str, str]]:
+        """Resolved name -> (name as given, type, qos kind) of what to record; ParameterError naming a bad entry."""
         wanted = [t for t in self.params["topics"] if t] or list(GRAPH_TOPICS)
         for topic in wanted:
             if topic not in GRAPH_TOPICS:
                 raise ParameterError(f"recorder: parameter 'topics' names {topic!r}, not a graph topic: "
                                      f"{sorted(GRAPH_TOPICS)}")
-        topics = {t: GRAPH_TOPICS[t] for t in wanted}
-        for entry in (e for e in self.params["extra_topics"] if e):
-            name, typename, qos_kind = parse_extra_topic(entry)
-            topics[name] = (typename, qos_kind)
-        added: dict[str, str] = {}
-        for topic, (typename, qos_kind) in topics.items():
+        entries = [(t, *GRAPH_TOPICS[t]) for t in wanted]
+        entries += [parse_extra_topic(e) for e in self.params["extra_topics"] if e]
+        out: dict[str, tuple[str, str, str]] = {}
+        for topic, typename, qos_kind in entries:
             full = self.resolve_topic_name(topic)
-            # an extra entry may name a graph topic again ('/physreflect/x' and 'physreflect/x')
-            if full in added:
-                if added[full] != typename:
-                    raise ParameterError(f"recorder: {topic!r} is recorded already as {added[full]}, not {typename}")
+            # an extra entry may name a graph topic again ('/physreflect/x' and 'physreflect/x'): once
+            if full in out:
+                if out[full][1] != typename:
+                    raise ParameterError(f"recorder: {topic!r} is recorded already as {out[full][1]}, not {typename}")
                 continue
-            added[full] = typename
+            out[full] = (topic, typename, qos_kind)
+        return out
+
+    def setup(self) -> None:
+        """Open the bag (an existing path is an error: never overwrite a recording) and subscribe."""
+        # parameters first: a bad one leaves no empty bag behind
+        topics = self.recorded_topics()
+        path = self.params["bag_path"] or f"bags/run_{time.strftime('%Y%m%d_%H%M%S')}"
+        self.writer = BagWriter(
+            Path(path), flush_interval_s=self.params["flush_interval_s"], compression=self.params["compression"],
+        )
+        for full, (topic, typename, qos_kind) in topics.items():
             self.writer.add_topic(full, typename, qos=qos_profile(
                 reliable=qos_kind != "sensor", transient_local=qos_kind == "latched"))
             self._subs.append(subscribe(self,
                 message_class(typename), topic,
                 lambda data, info, t=full: self._on_message(t, data, info), QOS_BY_KIND[qos_kind], raw=True,
             ))
-        self.get_logger().info(f"recording {len(added)} topics to {path}")
+        self.get_logger().info(f"recording {len(topics)} topics to {path}")
 
     def _on_message(self, topic: str, data: bytes, info: dict[str, Any]) -> None:
         writer = self.writer
