@@ -42,7 +42,6 @@ def test_bad_extra_topic_entries_are_named(entry: str, says: str) -> None:
     assert repr(entry) in str(err.value) and says in str(err.value)
 
 
-
 @pytest.fixture
 def recorder(tmp_path: Path) -> Iterator[Recorder]:
     """A Recorder in this process on a DDS domain of its own; not spun, so nothing autostarts."""
