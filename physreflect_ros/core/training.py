@@ -334,6 +334,10 @@ class Phase1Config:
     # leaves stage (a) with the average (0 = off: the last iterate). F and G are not averaged, and the
     # average draws no random numbers, so F, G and tau_E are the same with and without it
     policy_ema: float = 0.0
+    # a checkpoint.pt whose policy, F, G and normalization the run starts from instead of a fresh
+    # init (DAgger's aggregate-and-continue: fine-tune a trained policy on the data its own rollouts
+    # added); its state layout and network shapes must match this config's. "" = train from scratch
+    init_from: str = ""
     max_steps_per_epoch: int = 0  # 0 = one full pass over the transitions
     align_steps_per_epoch: int = 100
     align_batch_size: int = 32
@@ -375,6 +379,10 @@ class Phase1Config:
     # for some tasks (DAgger on two of five) does not thin out the others' share of the updates
     # (measured: it fits every task, but the two long tasks fail closed-loop; models/README.md)
     policy_task_balance: str = "none"
+    # the tasks (names of the StateSpec's 'task' block) whose segments the policy trains on in stages
+    # (a) and (c); F and G still see all of D_mix. With init_from, a DAgger fine-tune on the tasks the
+    # new labels cover leaves the other tasks' fit as the init had it. () = every task
+    policy_tasks: tuple[str, ...] = ()
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
     # per-dim divisor of the discrepancy before tau_delta's norms: "delta_std" (the training data's
@@ -387,7 +395,7 @@ class Phase1Config:
 
     def __post_init__(self) -> None:
         for name in ("hidden", "policy_hidden", "action_low", "action_high", "policy_ignored_fields",
-                     "policy_fine_fields"):
+                     "policy_fine_fields", "policy_tasks"):
             setattr(self, name, tuple(getattr(self, name)))
         if self.energy_weights is not None:
             self.energy_weights = tuple(float(w) for w in self.energy_weights)
@@ -548,6 +556,23 @@ def task_balanced_cdf(states: np.ndarray, spec: StateSpec) -> np.ndarray:
     return cdf / cdf[-1]
 
 
+def task_rows(data: TransitionDataset, spec: StateSpec, tasks: Sequence[str]) -> TransitionDataset:
+    """The rows of `data` whose task flag (StateSpec block 'task') is one of `tasks`."""
+    names = [f"task.{t}" for t in tasks]
+    unknown = [n for n in names if n not in spec.field_names]
+    if unknown:
+        known = [f.removeprefix("task.") for f in spec.field_names if f.startswith("task.")]
+        bad = [n.removeprefix("task.") for n in unknown]
+        msg = f"policy_tasks {bad} are not tasks of the StateSpec (it has {known})"
+        raise ConfigError(msg)
+    cols = [spec.field_names.index(n) for n in names]
+    keep = np.flatnonzero(data.states[:, cols].max(axis=1) > 0.5)
+    if keep.size == 0:
+        msg = f"policy_tasks {list(tasks)}: the policy's data has no rows of these tasks"
+        raise DatasetError(msg)
+    return data.subset(keep)
+
+
 def train_phase1(
     config: Phase1Config,
     d_mix: TransitionDataset,
@@ -620,7 +645,8 @@ def train_phase1(
     policy_rows: dict[str, tuple[TransitionDataset, np.ndarray, np.ndarray | None]] = {}
     # with policy_task_balance: task, the cumulative draw probability of each stage's segment starts
     policy_cdf: dict[str, np.ndarray] = {}
-    for stage_name, d in (("joint", pol_data), ("align", hq_train)):
+    for stage_name, stage_data in (("joint", pol_data), ("align", hq_train)):
+        d = task_rows(stage_data, spec, config.policy_tasks) if config.policy_tasks else stage_data
         ends = d.run_ends() if pad_end else None
         starts_d = d.padded_starts(config.horizon, ends) if pad_end else d.segment_starts(config.horizon)
         policy_rows[stage_name] = (d, starts_d, ends)
@@ -632,7 +658,21 @@ def train_phase1(
         raise DatasetError(msg)
 
     a_dim = d_mix.action_dim
-    stats = NormStats.fit(d_mix.states, d_mix.actions, d_mix.next_states, gripper_index=6 if a_dim == 7 else None)
+    init = None
+    if config.init_from:
+        from physreflect_ros.core.checkpoint import CheckpointError, load_checkpoint
+
+        try:
+            init = load_checkpoint(config.init_from, spec)
+        except CheckpointError as exc:
+            msg = f"Phase1Config.init_from: {exc}"
+            raise ConfigError(msg) from exc
+    # a warm start keeps the normalization its weights were trained against
+    stats = (
+        init.norm_stats
+        if init is not None
+        else NormStats.fit(d_mix.states, d_mix.actions, d_mix.next_states, gripper_index=6 if a_dim == 7 else None)
+    )
     mcfg = ModelConfig(spec.dim, a_dim, config.hidden)
     pcfg = PolicyConfig(
         spec.dim,
@@ -654,6 +694,20 @@ def train_phase1(
     policy = BuiltinPolicy(pcfg, stats)
     fwd = ForwardModel(mcfg, stats)
     inv = InverseModel(mcfg, stats)
+    if init is not None:
+        for what, mine, theirs in (("F/G", mcfg, init.model_config), ("policy", pcfg, init.policy_config)):
+            if theirs is None or mine.to_dict() != theirs.to_dict():
+                msg = (
+                    f"Phase1Config.init_from {config.init_from}: its {what} network "
+                    f"({None if theirs is None else theirs.to_dict()}) differs from this config's ({mine.to_dict()})"
+                )
+                raise ConfigError(msg)
+        if init.policy_state is None:
+            msg = f"Phase1Config.init_from {config.init_from}: the checkpoint has no policy weights"
+            raise ConfigError(msg)
+        policy.load_state_dict(init.policy_state)
+        fwd.load_state_dict(init.forward_state)
+        inv.load_state_dict(init.inverse_state)
     w_a = torch.as_tensor(energy_weights(a_dim, config.energy_weights))
 
     out = Path(out_dir) if out_dir is not None else None
@@ -912,7 +966,8 @@ def _plot_losses(path: Path, history: Sequence[Mapping[str, Any]]) -> None:
     ax.set_xlabel("epoch (all stages)")
     ax.set_ylabel("loss")
     ax.set_yscale("symlog", linthresh=1e-3)
-    ax.legend(fontsize=8)
+    if history:  # a run with no epochs (init_from, all stages 0) has no curves to name
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -15,7 +15,7 @@ from physreflect_ros.core.errors import CheckpointError, ConfigError, DatasetErr
 from physreflect_ros.core.evaluation import energy_auroc, evaluate_backbone
 from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.core.toy import ToyConfig, make_toy_dataset, toy_segments, toy_state_spec
-from physreflect_ros.core.training import Phase1Config, TransitionDataset, task_balanced_cdf, train_phase1
+from physreflect_ros.core.training import Phase1Config, TransitionDataset, task_balanced_cdf, task_rows, train_phase1
 
 TOY = ToyConfig()
 
@@ -403,3 +403,59 @@ def test_task_balance_fits_the_minority_task() -> None:
         seg = res.policy.sample(np.array([0.0, 1.0, 0.5]), "", k=200, horizon=4, rng=np.random.default_rng(0))
         errors[balance] = float(np.abs(seg[:, :, 0].mean() - (-0.6)))
     assert errors["task"] < 0.5 * errors["none"], errors
+
+
+def test_init_from_warm_starts_and_refuses_a_mismatch(trained, toy_data, tmp_path: Path) -> None:
+    """init_from starts every network and the normalization from a checkpoint; a shape or layout mismatch is refused."""
+    res, out = trained
+    mix, hq = toy_data
+    spec = toy_state_spec()
+    init = str(out / "checkpoint.pt")
+    # no epochs: the run returns the init's weights, and calibrating them again gives its tau_E
+    same = train_phase1(small_config(init_from=init, epochs_joint=0, epochs_refine=0, epochs_align=0), mix, hq, spec,
+                        tmp_path / "same", progress=False)
+    for a, b in ((res.policy, same.policy), (res.forward_model, same.forward_model),
+                 (res.inverse_model, same.inverse_model)):
+        for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
+            assert torch.equal(x, y)
+    assert same.tau_e == pytest.approx(res.tau_e, rel=1e-6)
+    # continued on other data (D_hq as D_mix): the normalization stays the init's, and the first
+    # epoch starts from a fitted policy, far below a fresh init's first epoch
+    kw = dict(epochs_joint=1, epochs_refine=0, epochs_align=0)
+    warm = train_phase1(small_config(init_from=init, **kw), hq, hq, spec, tmp_path / "warm", progress=False)
+    cold = train_phase1(small_config(**kw), hq, hq, spec, tmp_path / "cold", progress=False)
+    stats = load_checkpoint(warm.checkpoint_path).norm_stats.to_dict()
+    assert json.dumps(stats, sort_keys=True) == json.dumps(load_checkpoint(init).norm_stats.to_dict(), sort_keys=True)
+    assert warm.metrics["history"][0]["policy"] < cold.metrics["history"][0]["policy"] - 0.5
+    with pytest.raises(ConfigError, match=r"init_from .*policy network"):
+        train_phase1(small_config(init_from=init, policy_hidden=(32, 32), **kw), mix, hq, spec, progress=False)
+    with pytest.raises(ConfigError, match=r"init_from .*F/G network"):
+        train_phase1(small_config(init_from=init, hidden=(32,), **kw), mix, hq, spec, progress=False)
+    with pytest.raises(ConfigError, match=r"init_from: checkpoint .*missing.pt does not exist"):
+        train_phase1(small_config(init_from=str(tmp_path / "missing.pt"), **kw), mix, hq, spec, progress=False)
+
+
+def test_policy_tasks_trains_the_policy_on_the_named_tasks_only() -> None:
+    """policy_tasks keeps the policy's segments of the named tasks; unknown names and no rows are refused."""
+    torch.set_num_threads(1)
+    data, spec = _two_tasks(50, 50)
+    cfg = small_config(
+        epochs_joint=10, epochs_refine=0, epochs_align=1, max_steps_per_epoch=10, policy_data="hq",
+        policy_ema=0.0, holdout_fraction=0.0, n_components=2, batch_size=64, policy_tasks=["a"],
+    )
+    assert cfg.policy_tasks == ("a",)
+    mean_x: dict[str, dict[str, float]] = {}
+    for tasks in (("a",), ()):
+        res = train_phase1(Phase1Config.from_dict({**cfg.to_dict(), "policy_tasks": tasks}), data, data, spec, None,
+                           progress=False)
+        for name, state in (("a", [1.0, 0.0, 0.5]), ("b", [0.0, 1.0, 0.5])):
+            seg = res.policy.sample(np.array(state), "", k=200, horizon=4, rng=np.random.default_rng(0))
+            mean_x.setdefault(name, {})[",".join(tasks) or "all"] = float(seg[:, :, 0].mean())
+    # task a's motion (+0.6) is learnt either way; task b's (-0.6) only when b is a policy target
+    assert abs(mean_x["a"]["a"] - 0.6) < 0.15 and abs(mean_x["b"]["all"] + 0.6) < 0.15, mean_x
+    assert abs(mean_x["b"]["a"] + 0.6) > 0.3, mean_x
+    assert len(task_rows(data, spec, ["b"])) == 500
+    with pytest.raises(ConfigError, match=r"policy_tasks \['c'\] are not tasks of the StateSpec \(it has \['a', 'b'\]"):
+        train_phase1(small_config(policy_tasks=["a", "c"], epochs_joint=1), data, data, spec, None, progress=False)
+    with pytest.raises(DatasetError, match=r"policy_tasks \['b'\]: the policy's data has no rows"):
+        task_rows(data.subset(np.arange(100)), spec, ["b"])
