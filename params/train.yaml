@@ -56,6 +56,11 @@ phase1:
   # each task equally often; it fit every task's expert motion but starved the two long ones
   # (drawer_cycle 1-6%, lid_open 13-24% on development episodes); models/README.md
   policy_task_balance: none
+  # a DAgger round from a trained policy: init_from a checkpoint.pt (policy, F, G and normalization;
+  # other network shapes are refused) and, with policy_tasks, train the policy on those tasks'
+  # segments only; measured and not adopted (models/README.md, "Where these checkpoints stand")
+  init_from: ""               # "" = a fresh init
+  policy_tasks: []            # [] = every task
   tau_e_quantile: 0.95        # tau_E = 95% quantile of held-out executed expert segment energies
   tau_delta_quantile: 0.95    # tau_delta = 95% quantile of held-out one-step discrepancy norms
   tau_delta_scale: delta_std  # discrepancies divided per dim by the state-delta std (normalized units)
