@@ -60,7 +60,7 @@ def test_max_steps_parses_caps_and_refuses_bad_ones() -> None:
         "drawer_cycle": 220, "lid_open": 240, "table_busy": None}
     for bad, why in (("drawer=220", "unknown task 'drawer'"), ("-1", ">= 0"), ("ten", "0, N or task=N"),
                      ("lid_open=240,300", "0, N or task=N"), ("lid_open=", "0, N or task=N"),
-                     ("table_busy=151", "above the task's own budget of 150")):
+                     ("table_busy=201", "above the task's own budget of 200")):
         with pytest.raises(ValueError, match=why):
             parse_max_steps(bad, tasks)
 

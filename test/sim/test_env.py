@@ -38,8 +38,8 @@ def test_scene_random_controls_no_warnings(task: str) -> None:
 @pytest.mark.parametrize("task", ALL)
 def test_expert_succeeds(task: str) -> None:
     """The scripted expert solves two seeded episodes of every task through real contact physics,
-    well inside the step budget: every task gives about 3x the expert's episode, so a policy that is
-    slower than the expert still has time (drawer_cycle and lid_open once had 1.6-1.9x)."""
+    well inside the step budget: every task gives about 4x the expert's episode, so a policy that is
+    slower than the expert still has time (drawer_cycle and lid_open once had 1.6-1.9x, then 3x)."""
     env = make_env(task, 11)
     expert = make_expert(task)
     for _ in range(2):
@@ -47,7 +47,7 @@ def test_expert_succeeds(task: str) -> None:
         assert r["success"], (task, r)
         assert all(r["stage_success"])
         assert env.physics.warnings() == {}
-        assert 2.4 <= TASKS[task].max_steps / r["steps"] <= 3.6, (task, r["steps"], TASKS[task].max_steps)
+        assert 3.2 <= TASKS[task].max_steps / r["steps"] <= 4.8, (task, r["steps"], TASKS[task].max_steps)
 
 
 @pytest.mark.parametrize("level", [None, "strong"])

@@ -82,6 +82,8 @@ class Task:
 
     name: str = "task"
     stages: tuple[str, ...] = ()
+    # the episode's step budget; every task gives about 4x its scripted expert's median episode, so a
+    # policy slower than the expert still has time (models/README.md, "Step budgets")
     max_steps: int = 200
     templates: tuple[str, ...] = ()
 

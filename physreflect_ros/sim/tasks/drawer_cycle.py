@@ -39,9 +39,9 @@ class DrawerCycle(Task):
 
     name = "drawer_cycle"
     stages = ("align_handle", "open_drawer", "place_object", "close_drawer")
-    # about 3x the expert's episode (median 117 steps), like the other tasks' budgets (2.8-3.1x); at
+    # about 4x the expert's episode (median 117 steps), the rule for every task (Task.max_steps); at
     # 220 (1.9x) every base failure was a timeout and successes took up to 217 steps (models/README.md)
-    max_steps = 350
+    max_steps = 470
     templates = (
         "open the drawer, put the {color} block inside and close the drawer",
         "pull the drawer open, place the {color} cube in it, then shut the drawer",

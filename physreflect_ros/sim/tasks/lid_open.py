@@ -38,9 +38,9 @@ class LidOpen(Task):
 
     name = "lid_open"
     stages = ("open_lid", "grasp_object", "retrieve", "close_lid")
-    # about 3x the expert's episode (median 151 steps), like the other tasks' budgets (2.8-3.1x); at
+    # about 4x the expert's episode (median 151 steps), the rule for every task (Task.max_steps); at
     # 240 (1.6x) every base failure was a timeout and successes took up to 233 steps (models/README.md)
-    max_steps = 450
+    max_steps = 600
     templates = (
         "open the lid, take out the {color} block, put it on the green mark and close the lid",
         "lift the lid of the box, retrieve the {color} cube onto the mark, then close the lid",

@@ -36,7 +36,7 @@ class PartAssembly(Task):
 
     name = "part_assembly"
     stages = ("grasp_peg", "align", "insert", "press_fit", "release")
-    max_steps = 160
+    max_steps = 200  # about 4x the expert's episode (median 51 steps), as for every task
     templates = (
         "assemble the {color} peg into the socket with a press fit",
         "align the {color} peg with the socket and press it in to assemble the parts",

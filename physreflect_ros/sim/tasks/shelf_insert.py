@@ -32,7 +32,7 @@ class ShelfInsert(Task):
 
     name = "shelf_insert"
     stages = ("grasp", "lift", "align", "insert", "release")
-    max_steps = 160
+    max_steps = 230  # about 4x the expert's episode (median 58 steps), as for every task
     templates = (
         "insert the {color} block into the slot on the shelf",
         "slide the {color} plate down into the narrow slot of the shelf",

@@ -34,7 +34,7 @@ class TableBusy(Task):
 
     name = "table_busy"
     stages = ("grasp", "lift", "transport", "place")
-    max_steps = 150
+    max_steps = 200  # about 4x the expert's episode (median 50 steps), as for every task
     templates = (
         "put the {color} block into the container",
         "clear the {color} block off the cluttered table and drop it in the container",
