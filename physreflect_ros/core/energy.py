@@ -215,10 +215,10 @@ class FeasibilityScorer:
             self._g_next_t = g_d.t().contiguous()
             self._g_hidden = [self._g_prev] + [_dense(lw.weight, lw.bias, lln) for lw, lln in g_layers[1:-1]]
             last, _ = g_layers[-1]
-            self._g_out = _dense(last.weight, last.bias, None)
             # G's last layer is narrow (A = 7 outputs): MKL's (H*K, h) x (h, 7) GEMM runs at a tenth of
             # its usual rate here, (7, h) x (h, H*K) on the untransposed weight about 4x faster
             self._g_out_w = last.weight.detach().clone().contiguous()
+            self._g_out_b = last.bias.detach().clone()
             self._a_mean = gm.a_mean.detach().clone()
             self._a_inv_std = (1.0 / gm.a_std).detach().clone()
 
@@ -279,7 +279,7 @@ class FeasibilityScorer:
         z = torch.addmm(self._g_prev.bias, flat[: h * k], self._g_prev.weight_t)
         z.addmm_(flat[k:], self._g_next_t)
         hid = _hidden(z, self._g_hidden, self._bf16)
-        a_hat_n = torch.mm(self._g_out_w, hid.t()).t().add_(self._g_out.bias)
+        a_hat_n = torch.mm(self._g_out_w, hid.t()).t().add_(self._g_out_b)
         resid = (acts_hk - self._a_mean).mul_(self._a_inv_std).sub_(a_hat_n)
         step_e = (resid.square() @ self.weights).view(h, k)
         energies = step_e.sum(0)

@@ -380,8 +380,9 @@ class Phase1Config:
     # (measured: it fits every task, but the two long tasks fail closed-loop; models/README.md)
     policy_task_balance: str = "none"
     # the tasks (names of the StateSpec's 'task' block) whose segments the policy trains on in stages
-    # (a) and (c); F and G still see all of D_mix. With init_from, a DAgger fine-tune on the tasks the
-    # new labels cover leaves the other tasks' fit as the init had it. () = every task
+    # (a) and (c); F and G still see all of D_mix. Meant for a DAgger fine-tune (init_from) on the tasks
+    # the new labels cover; the other tasks still move through the shared weights (measured: table_busy
+    # rose to 88-92% whether its own segments were trained on or not; models/README.md). () = every task
     policy_tasks: tuple[str, ...] = ()
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
