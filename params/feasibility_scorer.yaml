@@ -15,11 +15,11 @@ feasibility_scorer:
     temperature: 1.0
     # resampling attempts when min E > tau_E [0, 20]
     max_resamples: 2
-    # what to execute when no attempt is feasible (one of: relax, hold)
+    # what to execute when no attempt is feasible: relax (lowest energy seen), hold, or policy (the policy's own first candidate) (one of: relax, hold, policy)
     fallback: "relax"
     # multiply the checkpoint's tau_E [0.01, 100.0]
     tau_e_scale: 1.0
-    # which candidate under tau_E: argmin (Algorithm 2) or first_feasible (one of: argmin, first_feasible)
+    # which candidate under tau_E: argmin (Algorithm 2) or first_feasible (the first in the policy's sampling order) (one of: argmin, first_feasible)
     selection: "argmin"
     # guidance from the rule reflector or the learned R_omega of `train phase2` (one of: rule, learned)
     reflector: "rule"

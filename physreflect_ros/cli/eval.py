@@ -47,6 +47,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--reflector", type=Path, default=None,
                    help="`train phase2` output folder: variants that reflect use its learned reflector and "
                         "guidance-conditioned policy (default: the rule reflector)")
+    p.add_argument("--params", type=Path, action="append", default=[], metavar="FILE",
+                   help="ROS 2 parameter file read after params/<node>.yaml, in both modes (repeatable); the "
+                        "decision parameters in force are recorded in the results")
     p.add_argument("--max-steps", type=int, default=0, help="step cap per episode (default 0 = the task's own)")
     p.add_argument("--no-expert", dest="expert", action="store_false",
                    help="leave out the scripted expert's row (upper bound)")
@@ -74,6 +77,8 @@ def canonical_argv(args: argparse.Namespace, tasks: tuple[str, ...], variants: t
         argv.append("--no-expert")
     if args.reflector is not None:
         argv += ["--reflector", str(args.reflector)]
+    for f in args.params:
+        argv += ["--params", str(f)]
     if args.mode == "graph":
         argv += ["--episode-timeout", str(args.episode_timeout)]
     if args.bootstrap != 10_000:
@@ -107,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
                                 models=args.models, disturb=args.disturb, max_steps=args.max_steps,
                                 workers=args.workers, mode=args.mode, expert=args.expert,
                                 episode_timeout_s=args.episode_timeout, domain_id=args.domain_id, argv=argv,
-                                reflector=args.reflector)
+                                reflector=args.reflector, params_files=tuple(args.params))
     except EvalConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -5,7 +5,10 @@ full procedure: score the K candidates, take i* = argmin E; if E[i*] > tau_E dra
 decides:
   relax - execute the lowest-energy candidate seen over *all* attempts, flagged infeasible
           (the paper's "or relax tau_E": the threshold is relaxed to the best achievable energy);
-  hold  - execute a hold segment (zero motion, gripper command supplied by the caller), flagged.
+  hold  - execute a hold segment (zero motion, gripper command supplied by the caller), flagged;
+  policy - execute the policy's own first candidate of the first attempt, flagged: the filter then
+          only ever overrides the policy when it has a feasible alternative, and never replaces the
+          policy's motion by the set's smallest one (argmin E over 48 candidates is the hesitation).
 Which feasible candidate (SelectionConfig.rule):
   argmin         - the lowest-energy one (the paper's Algorithm 2);
   first_feasible - the first one in sampling order with E <= tau_E: rejection sampling from the
@@ -52,6 +55,7 @@ class Fallback(enum.StrEnum):
 
     RELAX = "relax"
     HOLD = "hold"
+    POLICY = "policy"
 
 
 @dataclass
@@ -129,6 +133,7 @@ class Selector:
         self.energies: list[np.ndarray] = []
         self.attempts = 0
         self._best: tuple[float, int, int, np.ndarray, np.ndarray] | None = None
+        self._first: tuple[float, int, int, np.ndarray, np.ndarray] | None = None
         self.result: SelectionResult | None = None
 
     @property
@@ -173,6 +178,8 @@ class Selector:
         i = int(np.argmin(e))
         if self._best is None or e[i] < self._best[0]:
             self._best = (float(e[i]), attempt, i, cands[i].copy(), result.predicted_states[i].copy())
+        if self._first is None:
+            self._first = (float(e[0]), attempt, 0, cands[0].copy(), result.predicted_states[0].copy())
         if self.config.rule is Rule.FIRST_FEASIBLE and e[i] <= self.config.tau_e:
             i = int(np.nonzero(e <= self.config.tau_e)[0][0])
         if e[i] <= self.config.tau_e:
@@ -183,15 +190,15 @@ class Selector:
             return self.result
         if attempt < self.config.max_resamples:
             return None
-        return None if self.config.fallback is Fallback.HOLD else self._relax()
+        return None if self.config.fallback is Fallback.HOLD else self._fall_back()
 
-    def _relax(self) -> SelectionResult:
-        best = self._best
-        if best is None:  # unreachable: offer() sets it before any fallback
+    def _fall_back(self) -> SelectionResult:
+        kept = self._first if self.config.fallback is Fallback.POLICY else self._best
+        if kept is None:  # unreachable: offer() sets both before any fallback
             msg = "no attempt was scored"
             raise SelectionError(msg)
         self.result = SelectionResult(
-            best[3], best[2], best[1], self.attempts, self.energies, best[0], False, Fallback.RELAX, best[4]
+            kept[3], kept[2], kept[1], self.attempts, self.energies, kept[0], False, self.config.fallback, kept[4]
         )
         return self.result
 

@@ -343,6 +343,10 @@ def render_markdown(res: Mapping[str, Any], meta: Mapping[str, Any], figures: Se
               f"workers: {cfg['workers']}",
               f"- Models: {cfg['models']} (sha256 " + ", ".join(f"{k} {v[:12]}" for k, v in
                                                               meta["checkpoints"].items()) + ")"]
+    if cfg.get("execution"):
+        files = ", ".join(cfg.get("params_files") or []) or "none"
+        lines.append("- Decision parameters in force (params/<node>.yaml, then --params: " + files + "): "
+                     + ", ".join(f"{k} {v}" for k, v in cfg["execution"].items()))
     git = meta.get("git") or {}
     if git:
         lines.append(f"- Code: commit {git['commit'][:12]}{' with local changes' if git['dirty'] else ''}")

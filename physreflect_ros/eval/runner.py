@@ -47,7 +47,7 @@ CONFIG_FILE = "config.json"
 SESSIONS_FILE = "sessions.jsonl"
 MODES = ("in_process", "graph")
 # settings that change what an episode does: a resumed run must match them exactly
-FINGERPRINT_KEYS = ("disturb", "max_steps", "mode", "record_version", "reflector")
+FINGERPRINT_KEYS = ("disturb", "max_steps", "mode", "record_version", "reflector", "execution")
 Log = Callable[[str], None]
 
 
@@ -96,10 +96,27 @@ class EvalConfig:
     argv: list[str] = field(default_factory=list)
     # `train phase2` output: variants that reflect use its learned reflector and guidance-conditioned policy
     reflector: Path | None = None
+    # `--params FILE`s, read after params/<node>.yaml in both modes (graph.params.execution_params)
+    params_files: tuple[Path, ...] = ()
 
     def __post_init__(self) -> None:
+        from physreflect_ros.core.errors import ConfigError
+        from physreflect_ros.graph.params import execution_params
+
         self.out, self.models = Path(self.out), Path(self.models)
         self.reflector = None if self.reflector is None else Path(self.reflector)
+        self.params_files = tuple(Path(f) for f in self.params_files)
+        try:
+            # the decision parameters in force: the graph's nodes read the same files
+            self.execution, rest = execution_params(self.params_files)
+        except ConfigError as exc:
+            raise EvalConfigError(str(exc)) from None
+        if rest.get("reflector") == "learned" and self.reflector is None:
+            self.reflector = Path(rest["reflector_path"])
+        if self.mode == "in_process" and rest.get("policy_backend"):
+            msg = (f"policy_sampler.policy_backend {rest['policy_backend']!r}: the in-process eval runs the "
+                   "checkpoint's built-in policy; evaluate a policy server with --graph")
+            raise EvalConfigError(msg)
         bad_tasks = [t for t in self.tasks if t not in TASKS]
         bad_vars = [v for v in self.variants if v not in VARIANTS]
         checks = {
@@ -127,8 +144,8 @@ class EvalConfig:
         return make_jobs(self.tasks, self.variants, self.seeds, self.episodes, self.expert)
 
     def checkpoint_kinds(self) -> tuple[str, ...]:
-        """Checkpoint kinds the variants load ('full', 'ct')."""
-        kinds = {"ct" if v == "no_cycle_training" else "full" for v in self.variants}
+        """Checkpoint kinds the variants load ('full' always: every variant runs its policy; 'ct' for -CT's F, G)."""
+        kinds = {"ct" if v == "no_cycle_training" else "full" for v in self.variants} | {"full"}
         return tuple(sorted(kinds))
 
     def to_dict(self) -> dict[str, Any]:
@@ -139,6 +156,7 @@ class EvalConfig:
             "max_steps": self.max_steps, "workers": self.workers, "mode": self.mode, "expert": self.expert,
             "episode_timeout_s": self.episode_timeout_s, "record_version": RECORD_VERSION,
             "reflector": None if self.reflector is None else str(self.reflector),
+            "params_files": [str(f) for f in self.params_files], "execution": dict(self.execution),
         }
 
 
@@ -317,17 +335,19 @@ def build_record(job: Job, cfg_d: Mapping[str, Any], *, success: bool, failed: b
     return rec
 
 
-_CONTROLLERS: dict[tuple[str, str, str], Any] = {}
+_CONTROLLERS: dict[tuple[str, str, str, str], Any] = {}
 
 
-def _controller(models: str, variant: str, reflector: str | None = None) -> Any:
+def _controller(models: str, variant: str, reflector: str | None = None,
+                execution: Mapping[str, Any] | None = None) -> Any:
     """This process's controller of a variant, loaded on first use (cache per worker)."""
-    key = (str(models), variant, str(reflector or ""))
+    key = (str(models), variant, str(reflector or ""), json.dumps(dict(execution or {}), sort_keys=True))
     if key not in _CONTROLLERS:
         from physreflect_ros.core.controller import ExecutionConfig
         from physreflect_ros.graph.factory import load_controller
 
-        _CONTROLLERS[key] = load_controller(models, ExecutionConfig(variant=variant), reflector_path=reflector)
+        config = ExecutionConfig(variant=variant, **dict(execution or {}))
+        _CONTROLLERS[key] = load_controller(models, config, reflector_path=reflector)
     return _CONTROLLERS[key]
 
 
@@ -335,7 +355,8 @@ def run_job(job: Job, cfg_d: Mapping[str, Any]) -> dict[str, Any]:
     """Run one job in this process and return its record."""
     from physreflect_ros.graph.episode import run_episode
 
-    ctrl = None if job.variant == EXPERT else _controller(cfg_d["models"], job.variant, cfg_d.get("reflector"))
+    ctrl = None if job.variant == EXPERT else _controller(cfg_d["models"], job.variant, cfg_d.get("reflector"),
+                                                          cfg_d.get("execution"))
     col = StepCollector()
     res = run_episode(job.task, job.sim_seed, source=job.source, controller=ctrl, disturbances=cfg_d["disturb"],
                       episode_id=job.episode, max_steps=cfg_d["max_steps"] or None, sink=col,

@@ -1,8 +1,11 @@
 """Build a Controller from the committed checkpoints: the one place the in-process runner and the nodes load models.
 
 Layout of a models directory (see models/README.md):
-  <models_dir>/full/checkpoint.pt   trained with L_cyc   (variants full, base, no_reflection, no_feasibility)
-  <models_dir>/ct/checkpoint.pt     trained without it   (variant no_cycle_training, the -CT ablation)
+  <models_dir>/full/checkpoint.pt   trained with L_cyc: F, G, tau_E, tau_delta of every variant but -CT,
+                                    and the policy of every variant
+  <models_dir>/ct/checkpoint.pt     F and G trained without it (variant no_cycle_training, the -CT
+                                    ablation): only its scorer and thresholds are used, so -CT differs
+                                    from full in F and G alone, as the paper defines the ablation
 A directory that itself holds checkpoint.pt is accepted as well (e.g. `collect --policy models/full`),
 as long as its variant matches what was asked for.
 
@@ -102,15 +105,24 @@ def load_controller(
 ) -> Controller:
     """Policy + scorer + tau_E + tau_delta of the checkpoint the variant needs (config.variant_cfg.checkpoint_kind).
 
-    reflector_path (a `train phase2` output folder): for variants that reflect, the LearnedReflector
-    replaces the rule reflector and, unless `policy` is given, the guidance-conditioned policy
-    replaces the checkpoint's; variants without reflection ignore it (the -R ablation keeps the
-    original policy).
+    Every variant runs the same policy weights (controlled ablations): the 'full' checkpoint's policy,
+    or, with reflector_path (a `train phase2` output folder) that holds a guidance-conditioned
+    policy, that one, for every variant (base then runs it with no guidance). Variants that reflect
+    also take the folder's LearnedReflector instead of the rule reflector. `policy` replaces both.
     """
     set_single_thread()
-    bundle = load_bundle(models_dir, config.variant_cfg.checkpoint_kind, spec)
-    if reflector_path is not None and config.variant_cfg.reflection and reflector is None:
-        reflector, guided = load_phase2(reflector_path, bundle.state_spec)
+    kind = config.variant_cfg.checkpoint_kind
+    bundle = load_bundle(models_dir, kind, spec)
+    if reflector_path is not None:
+        learned, guided = load_phase2(reflector_path, bundle.state_spec)
+        if config.variant_cfg.reflection and reflector is None:
+            reflector = learned
         if policy is None:
             policy = guided
+    if policy is None and kind != "full":
+        try:
+            policy = load_bundle(models_dir, "full", spec).build_policy()
+        except CheckpointError as exc:
+            msg = f"variant {config.variant} runs the 'full' checkpoint's policy with its own F and G: {exc}"
+            raise CheckpointError(msg) from None
     return controller_from_bundle(bundle, config, reflector, policy=policy)

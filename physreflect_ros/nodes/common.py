@@ -8,7 +8,6 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import rclpy
@@ -20,6 +19,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from physreflect_ros.graph.launcher import PARENT_PID_ENV
+from physreflect_ros.graph.params import Param
 
 # QoS by stream: sensors best effort and shallow; decisions reliable; configuration latched
 SENSOR_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
@@ -69,39 +69,26 @@ class ParameterError(ValueError):
     """A node parameter has a bad value; the message names it."""
 
 
-@dataclass(frozen=True)
-class Param:
-    """Declaration of one node parameter: default, description and allowed range or choices."""
-
-    name: str
-    default: Any
-    description: str
-    low: float | None = None
-    high: float | None = None
-    choices: Sequence[str] | None = None
-
-    def descriptor(self) -> ParameterDescriptor:
-        """The rcl ParameterDescriptor (ranges are enforced by rcl on set as well)."""
-        desc = ParameterDescriptor(name=self.name, description=self.description)
-        if isinstance(self.default, bool):
-            desc.type = ParameterType.PARAMETER_BOOL
-        elif isinstance(self.default, int):
-            desc.type = ParameterType.PARAMETER_INTEGER
-            if self.low is not None and self.high is not None:
-                desc.integer_range = [IntegerRange(from_value=int(self.low), to_value=int(self.high), step=0)]
-        elif isinstance(self.default, float):
-            desc.type = ParameterType.PARAMETER_DOUBLE
-            if self.low is not None and self.high is not None:
-                desc.floating_point_range = [
-                    FloatingPointRange(from_value=float(self.low), to_value=float(self.high), step=0.0)
-                ]
-        elif isinstance(self.default, str):
-            desc.type = ParameterType.PARAMETER_STRING
-            if self.choices:
-                desc.additional_constraints = "one of: " + ", ".join(self.choices)
-        elif isinstance(self.default, list):
-            desc.type = ParameterType.PARAMETER_STRING_ARRAY
-        return desc
+def descriptor(p: Param) -> ParameterDescriptor:
+    """The rcl ParameterDescriptor of a declaration (ranges are enforced by rcl on set as well)."""
+    desc = ParameterDescriptor(name=p.name, description=p.description)
+    if isinstance(p.default, bool):
+        desc.type = ParameterType.PARAMETER_BOOL
+    elif isinstance(p.default, int):
+        desc.type = ParameterType.PARAMETER_INTEGER
+        if p.low is not None and p.high is not None:
+            desc.integer_range = [IntegerRange(from_value=int(p.low), to_value=int(p.high), step=0)]
+    elif isinstance(p.default, float):
+        desc.type = ParameterType.PARAMETER_DOUBLE
+        if p.low is not None and p.high is not None:
+            desc.floating_point_range = [FloatingPointRange(from_value=float(p.low), to_value=float(p.high), step=0.0)]
+    elif isinstance(p.default, str):
+        desc.type = ParameterType.PARAMETER_STRING
+        if p.choices:
+            desc.additional_constraints = "one of: " + ", ".join(p.choices)
+    elif isinstance(p.default, list):
+        desc.type = ParameterType.PARAMETER_STRING_ARRAY
+    return desc
 
 
 def declare_parameters(node: Node, params: Sequence[Param]) -> dict[str, Any]:
@@ -109,17 +96,14 @@ def declare_parameters(node: Node, params: Sequence[Param]) -> dict[str, Any]:
     values: dict[str, Any] = {}
     for p in params:
         try:
-            value = node.declare_parameter(p.name, p.default, p.descriptor()).value
+            value = node.declare_parameter(p.name, p.default, descriptor(p)).value
         except Exception as exc:  # rclpy raises InvalidParameterValueException / type errors
             msg = f"{node.get_name()}: parameter {p.name!r}: {exc}"
             raise ParameterError(msg) from exc
-        if p.choices is not None and value not in p.choices:
-            msg = f"{node.get_name()}: parameter {p.name!r} must be one of {list(p.choices)}, got {value!r}"
+        bad = p.problem(value)
+        if bad:
+            msg = f"{node.get_name()}: parameter {p.name!r} {bad}"
             raise ParameterError(msg)
-        numeric = isinstance(value, int | float) and not isinstance(value, bool)
-        if numeric and ((p.low is not None and value < p.low) or (p.high is not None and value > p.high)):
-                msg = f"{node.get_name()}: parameter {p.name!r} must be in [{p.low}, {p.high}], got {value!r}"
-                raise ParameterError(msg)
         values[p.name] = value
     return values
 

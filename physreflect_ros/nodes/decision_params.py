@@ -11,40 +11,18 @@ from typing import Any
 
 from physreflect_msgs.msg import EpisodeStatus
 
-from physreflect_ros.nodes.common import LATCHED_QOS, ManagedNode, Param, RejectLog, Topics, subscribe
+# declared in graph.params (no rclpy there), so the in-process runner reads params files the same way
+from physreflect_ros.graph.params import DECISION_PARAMS, EXECUTION_KEYS, REFLECTORS, VARIANTS
+from physreflect_ros.nodes.common import LATCHED_QOS, ManagedNode, RejectLog, Topics, subscribe
 
-VARIANTS = ("base", "no_reflection", "no_feasibility", "no_cycle_training", "full")
-REFLECTORS = ("rule", "learned")
-
-DECISION_PARAMS = (
-    Param("models_dir", "models", "folder holding full/ and ct/ checkpoints (relative to the working directory)"),
-    Param("variant", "full", "ablation variant of the loop", choices=VARIANTS),
-    Param("k", 16, "candidates per sampling attempt (K)", low=1, high=1024),
-    Param("horizon", 8, "actions per candidate segment (H)", low=1, high=64),
-    Param("execute_steps", 1, "actions executed per decision (receding horizon)", low=1, high=64),
-    Param("temperature", 1.0, "sampling temperature", low=0.01, high=10.0),
-    Param("max_resamples", 2, "resampling attempts when min E > tau_E", low=0, high=20),
-    Param("fallback", "relax", "what to execute when no attempt is feasible", choices=("relax", "hold")),
-    Param("tau_e_scale", 1.0, "multiply the checkpoint's tau_E", low=0.01, high=100.0),
-    Param("selection", "argmin", "which candidate under tau_E: argmin (Algorithm 2) or first_feasible",
-          choices=("argmin", "first_feasible")),
-    Param("reflector", "rule", "guidance from the rule reflector or the learned R_omega of `train phase2`",
-          choices=REFLECTORS),
-    Param("reflector_path", "models/reflector",
-          "train phase2 output folder (reflector.pt, policy.pt) used when reflector is learned"),
-    Param("autostart", True, "configure (load the models) and activate on start (no lifecycle manager needed)"),
-)
+__all__ = ["DECISION_PARAMS", "REFLECTORS", "VARIANTS", "DecisionNode", "build_controller", "execution_config"]
 
 
 def execution_config(params: dict[str, Any]) -> Any:
     """core.controller.ExecutionConfig from the declared parameter values."""
     from physreflect_ros.core.controller import ExecutionConfig
 
-    return ExecutionConfig(
-        variant=params["variant"], k=params["k"], horizon=params["horizon"], execute_steps=params["execute_steps"],
-        temperature=params["temperature"], max_resamples=params["max_resamples"], fallback=params["fallback"],
-        tau_e_scale=params["tau_e_scale"], selection=params["selection"],
-    )
+    return ExecutionConfig(variant=params["variant"], **{k: params[k] for k in EXECUTION_KEYS})
 
 
 def build_controller(params: dict[str, Any], policy: Any = None) -> Any:

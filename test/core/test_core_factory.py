@@ -78,3 +78,25 @@ def test_refuses_missing_kind_wrong_variant_and_other_layout(tmp_path: Path, mod
     save_checkpoint(tmp_path / "full" / "checkpoint.pt", _bundle("full", other))
     with pytest.raises(CheckpointError, match="refusing"):
         load_controller(tmp_path, ExecutionConfig(variant="base"))
+
+
+def test_every_variant_runs_the_same_policy_and_ct_differs_only_in_f_and_g() -> None:
+    """Controlled ablations on the committed models: one policy for all five variants; -CT's F and G
+    (and the thresholds calibrated on them) are its only difference from full."""
+    root = Path(__file__).resolve().parents[2] / "models"
+    if not (root / "ct" / "checkpoint.pt").is_file():
+        pytest.skip("the committed models are missing")
+    ctrls = {v: load_controller(root, ExecutionConfig(variant=v))
+             for v in ("base", "no_reflection", "no_feasibility", "no_cycle_training", "full")}
+    ref = ctrls["full"].policy.state_dict()
+    for v, c in ctrls.items():
+        sd = c.policy.state_dict()
+        assert sd.keys() == ref.keys()
+        assert all(torch.equal(sd[k], ref[k]) for k in ref), f"{v} runs other policy weights than full"
+    full, ct = ctrls["full"].scorer, ctrls["no_cycle_training"].scorer
+    f_full, f_ct = full.forward_model.state_dict(), ct.forward_model.state_dict()
+    assert any(not torch.equal(f_full[k], f_ct[k]) for k in f_full), "-CT must have its own F"
+    g_full, g_ct = full.inverse_model.state_dict(), ct.inverse_model.state_dict()
+    assert any(not torch.equal(g_full[k], g_ct[k]) for k in g_full), "-CT must have its own G"
+    assert ctrls["no_cycle_training"].tau_e == load_bundle(root, "ct").tau_e
+    assert ctrls["full"].tau_e == load_bundle(root, "full").tau_e
