@@ -41,6 +41,102 @@ def register(subparsers: Any) -> None:
                         "both = rclpy, then static, in one run")
     g.add_argument("--json", action="store_true", help="print JSON")
     g.set_defaults(func=run_graph_bench)
+    sel = sub.add_parser(
+        "selection", help="headroom of candidate selection: an outcome oracle vs base, argmin E and the rule",
+        description=selection_doc(), formatter_class=argparse.RawDescriptionHelpFormatter)
+    sel.add_argument("--tasks", default="all", help="comma list of tasks, or 'all' (default)")
+    sel.add_argument("--seed", type=int, default=560, help="base seed of the scenes (default 560, a development seed)")
+    sel.add_argument("--episodes", type=int, default=6, help="episodes per task and mode (default 6)")
+    sel.add_argument("--modes", default=",".join(("base", "oracle", "argmin", "rule")),
+                     help="comma list of base, oracle, argmin, rule (default all)")
+    sel.add_argument("--lookahead", type=int, default=8, help="policy steps after each candidate (default 8)")
+    sel.add_argument("--max-steps", type=int, default=0, help="step cap per episode (0 = the task's own)")
+    sel.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    sel.add_argument("--models", type=Path, default=Path("models"), help="checkpoint folder")
+    sel.add_argument("--params", type=Path, action="append", default=[], metavar="FILE",
+                     help="parameter file read after params/<node>.yaml (K, H, temperature, ...), as eval does")
+    sel.add_argument("--out", type=Path, default=None, help="folder for episodes.jsonl and summary.json")
+    sel.add_argument("--json", action="store_true", help="print the summary as JSON")
+    sel.set_defaults(func=run_selection_bench)
+
+
+def selection_doc() -> str:
+    """The oracle module's docstring (imports nothing heavy)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("physreflect_ros.eval.oracle")
+    if spec is None or spec.origin is None:
+        return ""
+    import ast
+
+    return ast.get_docstring(ast.parse(Path(spec.origin).read_text(encoding="utf-8"))) or ""
+
+
+def run_selection_bench(args: argparse.Namespace) -> int:
+    """Run the selection study and print per task: success per mode and E_feas against the oracle's labels."""
+    import sys
+
+    from tqdm import tqdm
+
+    from physreflect_ros.core.errors import ConfigError
+    from physreflect_ros.eval.oracle import MODES, StudyConfig, format_table, run_study, summarize
+    from physreflect_ros.eval.records import TASKS, jsonable
+    from physreflect_ros.eval.runner import parse_names
+    from physreflect_ros.graph.params import execution_params
+
+    try:
+        tasks = parse_names(args.tasks, TASKS, "task")
+        modes = parse_names(args.modes, MODES, "mode")
+        execution, _ = execution_params(args.params)
+        cfg = StudyConfig(tasks, args.seed, args.episodes, modes, args.lookahead, args.max_steps, args.workers,
+                          str(args.models), execution)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = args.out
+    log = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        log = (out / "episodes.jsonl").open("w", encoding="utf-8")
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(cfg.jobs()), desc="bench selection", unit="ep", file=sys.stderr, dynamic_ncols=True)
+
+    def on_episode(ep: Any) -> None:
+        bar.set_postfix_str(f"{ep.job.task}/{ep.job.mode}", refresh=False)
+        bar.update(1)
+        if log is not None:
+            log.write(json.dumps(ep.summary()) + "\n")
+            log.flush()
+
+    try:
+        episodes = run_study(cfg, on_episode)
+    finally:
+        bar.close()
+        if log is not None:
+            log.close()
+    summary = summarize(episodes, tasks, modes)
+    summary["config"] = {"tasks": list(tasks), "seed": cfg.seed, "episodes": cfg.episodes, "modes": list(modes),
+                         "lookahead": cfg.lookahead, "max_steps": cfg.max_steps, "models": cfg.models,
+                         "execution": execution, "wall_s": round(time.perf_counter() - t0, 1)}
+    if out is not None:
+        import numpy as np
+
+        lab = [(ep, st) for ep in episodes for st in ep.labelled]
+        if lab:  # the oracle's labels, to judge other scores offline (one row per labelled state)
+            np.savez(out / "labels.npz", task=np.array([ep.job.task for ep, _ in lab]),
+                     sim_seed=np.array([ep.job.sim_seed for ep, _ in lab]),
+                     stage=np.array([st.stage for _, st in lab]), energy=np.stack([st.energy for _, st in lab]),
+                     energy_first=np.stack([st.energy_first for _, st in lab]),
+                     score=np.stack([st.score for _, st in lab]), state=np.stack([st.state for _, st in lab]),
+                     candidates=np.stack([st.candidates for _, st in lab]))
+        (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2) + "\n")
+    if args.json:
+        print(json.dumps(jsonable(summary)))
+    else:
+        print(format_table(summary))
+        print(f"wall {summary['config']['wall_s']} s; success in %, Wilson 95% CI; AUROC of E_feas (E1: the executed "
+              "step alone) for bad vs good candidates on the oracle's states; rho: mean within-state Spearman")
+    return 0
 
 
 def run_graph_bench(args: argparse.Namespace) -> int:

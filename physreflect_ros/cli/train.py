@@ -145,6 +145,23 @@ def register(subparsers: Any) -> None:
                      help="use every episode, not only those that ended in success")
     cal.set_defaults(func=_calibrate)
 
+    cp = sub.add_parser(
+        "calibrate-policy",
+        help="fit tau_delta and tau_E to the policy they judge, from its own closed-loop episodes",
+        description=_policy_calibration_doc(), formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    cp.add_argument("--models", type=Path, default=Path("models"), help="folder with full/ and ct/ (default models)")
+    cp.add_argument("--tasks", default="all", help="comma list of tasks, or 'all' (default)")
+    cp.add_argument("--seed", type=int, default=557, help="base seed of the scenes (default 557, a development seed)")
+    cp.add_argument("--episodes", type=_positive_int, default=20, help="episodes per task (default 20; half held out)")
+    cp.add_argument("--quantile", type=float, default=0.95, help="nominal quantile of tau_delta (default 0.95)")
+    cp.add_argument("--tau-e-quantile", type=float, default=0.95,
+                    help="quantile of the successful episodes' candidate energies that tau_E is set to (default 0.95)")
+    cp.add_argument("--out", required=True, type=Path,
+                    help="output folder (full/ and ct/ written there; may equal --models)")
+    cp.add_argument("--json", action="store_true", help="print the reports as JSON")
+    cp.set_defaults(func=_calibrate_policy)
+
     toy = sub.add_parser(
         "toy-data",
         help="write toy point-mass D_mix / D_hq datasets for smoke tests",
@@ -480,6 +497,86 @@ def _calibrate(args: argparse.Namespace) -> int:
     print(f"{len(data)} transitions of {bundle.metrics['tau_delta_calibration']['episodes']} episodes: "
           f"tau_delta global {old.global_:.4g} -> {new.global_:.4g}; steps flagged {100 * before:.1f}% -> "
           f"{100 * after:.1f}% (nominal {100 * (1 - new.quantile):.0f}%)  -> {args.out / 'checkpoint.pt'}")
+    return 0
+
+
+def _policy_calibration_doc() -> str:
+    import ast
+    import importlib.util
+
+    spec = importlib.util.find_spec("physreflect_ros.eval.policy_calibration")
+    if spec is None or spec.origin is None:
+        return ""
+    return ast.get_docstring(ast.parse(Path(spec.origin).read_text(encoding="utf-8"))) or ""
+
+
+def _calibrate_policy(args: argparse.Namespace) -> int:
+    import shutil
+
+    from tqdm import tqdm
+
+    from physreflect_ros.core.checkpoint import save_checkpoint
+    from physreflect_ros.core.controller import ExecutionConfig
+    from physreflect_ros.core.errors import CoreError
+    from physreflect_ros.eval.policy_calibration import collect_policy_steps, fit_thresholds
+    from physreflect_ros.eval.records import TASKS, jsonable
+    from physreflect_ros.eval.runner import parse_names
+    from physreflect_ros.graph.factory import checkpoint_path, load_bundle, load_controller
+
+    try:
+        tasks = parse_names(args.tasks, TASKS, "task")
+        ctrl = load_controller(args.models, ExecutionConfig(variant="no_reflection"))
+    except (CoreError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    bar = tqdm(total=len(tasks) * args.episodes, desc="policy episodes", unit="ep", file=sys.stderr)
+
+    def tick(rec: dict[str, Any]) -> None:
+        bar.set_postfix_str(f"{rec['task']} {'ok' if rec['success'] else 'fail'}", refresh=False)
+        bar.update(1)
+
+    try:
+        data = collect_policy_steps(ctrl, tasks, args.seed, args.episodes, progress=tick)
+    finally:
+        bar.close()
+    reports = {}
+    for kind in ("full", "ct"):
+        try:
+            bundle = load_bundle(args.models, kind)
+            fit = fit_thresholds(data, bundle, quantile=args.quantile, tau_e_quantile=args.tau_e_quantile)
+        except CoreError as exc:
+            print(f"error: {kind}: {exc}", file=sys.stderr)
+            return 1
+        rep = {**fit["report"], "previous_tau_e": bundle.tau_e, "seed": args.seed, "tasks": list(tasks),
+               "episodes_per_task": args.episodes}
+        bundle.tau_delta, bundle.tau_e = fit["tau_delta"], fit["tau_e"]
+        bundle.metrics = {**dict(bundle.metrics), "policy_calibration": rep}
+        if isinstance(bundle.metrics.get("final"), dict):
+            bundle.metrics["final"] = {**bundle.metrics["final"], "tau_delta": fit["tau_delta"].to_dict(),
+                                       "tau_e": fit["tau_e"]}
+        src = checkpoint_path(args.models, kind).parent
+        dst = args.out / kind
+        dst.mkdir(parents=True, exist_ok=True)
+        if dst.resolve() != src.resolve():
+            for f in src.iterdir():
+                if f.is_file() and f.name not in ("checkpoint.pt", "train_state.pt"):
+                    shutil.copy2(f, dst / f.name)
+        save_checkpoint(dst / "checkpoint.pt", bundle)
+        mpath = dst / "metrics.json"
+        metrics = json.loads(mpath.read_text()) if mpath.is_file() else {}
+        metrics["policy_calibration"] = jsonable(rep)
+        mpath.write_text(json.dumps(metrics, indent=2, default=float))
+        reports[kind] = rep
+        h, p = rep["held_out"], rep["held_out_previous"] or {}
+        print(f"{kind}: tau_E {rep['previous_tau_e']:.4g} -> {rep['tau_e']:.4g} (held-out successful candidates "
+              f"accepted {100 * rep['candidates_accepted_previous']:.0f}% -> "
+              f"{100 * rep['candidates_accepted_held_out_successful']:.0f}%); steps flagged, held out: successful "
+              f"{100 * p.get('successful', {}).get('flagged_share', float('nan')):.1f}% -> "
+              f"{100 * h['successful']['flagged_share']:.1f}%, failed "
+              f"{100 * p.get('failed', {}).get('flagged_share', float('nan')):.1f}% -> "
+              f"{100 * h['failed']['flagged_share']:.1f}%  -> {dst / 'checkpoint.pt'}")
+    if args.json:
+        print(json.dumps(jsonable(reports)))
     return 0
 
 

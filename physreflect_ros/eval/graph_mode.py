@@ -51,7 +51,8 @@ def _run_launch(task: str, variant: str, jobs: list[Job], cfg: EvalConfig, *,
     # no recorder: the records go to episodes.jsonl, and 100 episodes of bags would be gigabytes
     learned: dict[str, Any] = {"reflector": "learned", "reflector_path": str(cfg.reflector)} if cfg.reflector else {}
     specs = graph_specs(task=task, variant=variant, models_dir=cfg.models, disturbances=cfg.disturb,
-                        record=False, extra_params_files=cfg.params_files, overrides={n: learned for n in DECISION_NODES} if learned else None)
+                        record=False, extra_params_files=cfg.params_files,
+                        overrides={n: learned for n in DECISION_NODES} if learned else None)
     log_dir = Path(cfg.out) / "graph_logs" / f"{task}_{variant}"
     launcher = Launcher(specs, log_dir=log_dir, domain_id=cfg.domain_id, on_death="stop", echo=log)
     log(f"[eval] graph for {task}/{variant}: {len(specs)} nodes, ROS_DOMAIN_ID={launcher.domain_id}, "

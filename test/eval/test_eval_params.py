@@ -76,7 +76,7 @@ def test_malformed_and_missing_files_are_refused(tmp_path: Path) -> None:
         execution_params([bad])
     with pytest.raises(ParamsFileError, match="cannot read"):
         execution_params([tmp_path / "absent.yaml"])
-    with pytest.raises(EvalConfigError, match="absent.yaml"):
+    with pytest.raises(EvalConfigError, match=r"absent\.yaml"):
         EvalConfig(params_files=(tmp_path / "absent.yaml",))
 
 

@@ -1,0 +1,425 @@
+"""Headroom of candidate selection: an oracle that labels each of the policy's K candidates by outcome.
+
+At every decision step of a closed-loop episode the policy draws K candidates (the first attempt of
+the feasibility loop: same K, H, temperature and seeds as no_reflection). For the oracle, the
+simulator is copied K times, candidate i's executed action(s) run in copy i, and then the policy
+itself continues in every copy for `lookahead` steps (one batched draw per step for all K copies).
+Candidate i's score is what happened in its copy:
+
+    score = stages completed in the window (+1 if the task succeeded) - 2 if the task failed
+            (drop, jam, out of the workspace: Task.failed) + 0.5 * how early the first stage came
+            - 0.01 * clamped steps
+
+so a candidate that makes the stage complete, or completes it sooner, outranks one that hesitates,
+and one that leads into a failure ranks last. Ties keep the policy's order (lowest index). The
+modes run closed loop on the same scenes (paired sim seeds):
+
+  base     the policy's first candidate (no selection)
+  oracle   the highest score (the ceiling of any verifier over these candidates at this K)
+  argmin   the lowest E_feas of the set (Algorithm 2 without resampling)
+  rule     first_feasible: the first candidate in the policy's order with E <= tau_E, else the first
+
+On the oracle's own states, E_feas is judged against the labels: at each state where the scores
+differ, the best-scoring candidates are "good" and the rest "bad"; AUROC of E for bad vs good,
+pooled, and the mean within-state Spearman correlation of -E with the score.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+MODES = ("base", "oracle", "argmin", "rule")
+FAIL_PENALTY = 2.0
+EARLY_BONUS = 0.5
+CLAMP_PENALTY = 0.01
+
+
+@dataclass(frozen=True)
+class OracleJob:
+    """One closed-loop episode of one mode."""
+
+    task: str
+    mode: str
+    seed: int  # base seed (graph.episode.episode_seed(seed, task, episode) is the scene)
+    episode: int
+
+    @property
+    def sim_seed(self) -> int:
+        """The scene's seed, the same for every mode."""
+        from physreflect_ros.graph.episode import episode_seed
+
+        return episode_seed(self.seed, self.task, self.episode)
+
+
+@dataclass
+class LabelledState:
+    """The K candidates' energies and oracle scores at one state."""
+
+    energy: np.ndarray  # (K,) E_feas over the whole segment
+    energy_first: np.ndarray  # (K,) E_feas of the executed step alone
+    score: np.ndarray  # (K,)
+    stage: int
+    state: np.ndarray | None = None  # (D,) s_t, so other scorers can be judged on the same labels offline
+    candidates: np.ndarray | None = None  # (K,H,A)
+
+
+@dataclass
+class OracleEpisode:
+    """Outcome of one study episode."""
+
+    job: OracleJob
+    success: bool
+    failed: bool
+    steps: int
+    stages_done: int
+    chosen_nonfirst: int  # steps where the mode executed another than the policy's first candidate
+    labelled: list[LabelledState] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready record (labels summarised, not listed)."""
+        return {"task": self.job.task, "mode": self.job.mode, "seed": self.job.seed, "episode": self.job.episode,
+                "sim_seed": self.job.sim_seed, "success": self.success, "failed": self.failed, "steps": self.steps,
+                "stages_done": self.stages_done, "chosen_nonfirst": self.chosen_nonfirst,
+                "labelled_states": len(self.labelled), "wall_s": round(self.wall_s, 2)}
+
+
+def score_outcomes(stages_gained: np.ndarray, first_at: np.ndarray, success: np.ndarray, failed: np.ndarray,
+                   clamped: np.ndarray, *, window: int) -> np.ndarray:
+    """Scores (K,) of K lookahead outcomes (see the module docstring); first_at is -1 where no stage came."""
+    gained = np.asarray(stages_gained, dtype=np.float64)
+    early = np.where(np.asarray(first_at) >= 0, (window - np.asarray(first_at, dtype=np.float64)) / max(window, 1), 0.0)
+    return (gained + np.asarray(success, dtype=np.float64) - FAIL_PENALTY * np.asarray(failed, dtype=np.float64)
+            + EARLY_BONUS * early - CLAMP_PENALTY * np.asarray(clamped, dtype=np.float64))
+
+
+def best_index(scores: np.ndarray) -> int:
+    """The highest score; ties go to the lowest index (the policy's own order)."""
+    s = np.asarray(scores, dtype=np.float64)
+    return int(np.nonzero(s >= s.max() - 1e-9)[0][0])
+
+
+class Snapshot:
+    """Everything of an Env a lookahead must restore: physics, task bookkeeping, perception history."""
+
+    def __init__(self, env: Any) -> None:
+        self.sim = env.get_sim_state()
+        self.history = list(env.history)
+        self.events = list(env.events)
+
+    def restore(self, env: Any) -> None:
+        """Put env back to the snapshot."""
+        env.set_sim_state(self.sim)
+        env._history = list(self.history)  # perception's o_{t-3..t}: not in the sim state
+        env.events = list(self.events)
+
+
+def label_candidates(copies: Sequence[Any], snap: Snapshot, candidates: np.ndarray, policy: Any, instruction: str,
+                     *, execute_steps: int, lookahead: int, temperature: float, rng: np.random.Generator,
+                     limit: int) -> np.ndarray:
+    """Scores (K,) of the candidates, each run in its own copy of the env and followed by the policy."""
+    k = candidates.shape[0]
+    gained = np.zeros(k, dtype=np.int64)
+    first_at = np.full(k, -1, dtype=np.int64)
+    success = np.zeros(k, dtype=bool)
+    failed = np.zeros(k, dtype=bool)
+    clamped = np.zeros(k, dtype=np.int64)
+    done = np.zeros(k, dtype=bool)
+    start = np.zeros(k, dtype=np.int64)
+    for i, env in enumerate(copies[:k]):
+        snap.restore(env)
+        start[i] = env.completed
+
+    def advance(i: int, action: np.ndarray, t: int) -> None:
+        env = copies[i]
+        out = env.step(np.asarray(action, dtype=np.float64))
+        clamped[i] += int(bool(out.clamped))
+        if env.completed > start[i] + gained[i]:
+            if first_at[i] < 0:
+                first_at[i] = t
+            gained[i] = env.completed - start[i]
+        if out.success:
+            success[i] = True
+        if out.info.get("failed", False):
+            failed[i] = True
+        if out.done or env.step_count >= limit:
+            done[i] = True
+
+    for i in range(k):
+        for a in candidates[i, :execute_steps]:
+            if not done[i]:
+                advance(i, a, 0)
+    for t in range(1, lookahead + 1):
+        live = [i for i in range(k) if not done[i]]
+        if not live:
+            break
+        states = np.stack([copies[i].abstract_state() for i in live])
+        acts = policy._draw(states, instruction, float(temperature), rng)  # one batched draw for every copy
+        for j, i in enumerate(live):
+            advance(i, acts[j, 0], t)
+    return score_outcomes(gained, first_at, success, failed, clamped, window=lookahead)
+
+
+def choose(mode: str, energies: np.ndarray, tau_e: float, scores: np.ndarray | None) -> int:
+    """The candidate a mode executes."""
+    if mode == "base":
+        return 0
+    if mode == "oracle":
+        if scores is None:
+            msg = "the oracle needs scores"
+            raise ValueError(msg)
+        return best_index(scores)
+    e = np.where(np.isfinite(energies), energies, np.inf)
+    if mode == "argmin":
+        return int(np.argmin(e))
+    if mode == "rule":
+        ok = np.nonzero(e <= tau_e)[0]
+        return int(ok[0]) if ok.size else 0
+    msg = f"unknown mode {mode!r}; known: {MODES}"
+    raise ValueError(msg)
+
+
+def run_study_episode(job: OracleJob, controller: Any, *, lookahead: int = 8, max_steps: int = 0,
+                      disturbances: str | None = None) -> OracleEpisode:
+    """One closed-loop episode of job.mode with the controller's sampler and scorer (see the module docstring)."""
+    from physreflect_ros.sim.env import make_env
+
+    t0 = time.perf_counter()
+    env = make_env(job.task, job.sim_seed, disturbances)
+    env.reset()
+    controller.start_episode(job.sim_seed, env.instruction)
+    limit = env.max_steps if not max_steps else min(max_steps, env.max_steps)
+    cfg = controller.config
+    copies: list[Any] = []
+    if job.mode == "oracle":
+        copies = [make_env(job.task, job.sim_seed, disturbances) for _ in range(cfg.k)]
+        for c in copies:
+            c.reset()
+    ep = OracleEpisode(job, False, False, 0, 0, 0)
+    step = 0
+    out = None
+    while env.step_count < limit:
+        s = env.abstract_state()
+        req = controller.sample_request(step, 0)
+        cands = controller.sample(s, req)
+        energies = controller.scorer.score(s, cands).energies.astype(np.float64)
+        scores = None
+        if job.mode == "oracle":
+            e_first = controller.scorer.score(s, cands[:, : cfg.execute_steps]).energies.astype(np.float64)
+            rng = np.random.default_rng([job.sim_seed & 0xFFFFFFFF, step, 0x0A1])
+            scores = label_candidates(copies, Snapshot(env), cands, controller.policy, req.instruction,
+                                      execute_steps=cfg.execute_steps, lookahead=lookahead,
+                                      temperature=req.temperature, rng=rng, limit=limit)
+            ep.labelled.append(LabelledState(energies, e_first, scores, env.completed, s, cands))
+        i = choose(job.mode, energies, controller.tau_e, scores)
+        ep.chosen_nonfirst += int(i != 0)
+        for a in cands[i, : cfg.execute_steps]:
+            out = env.step(np.asarray(a, dtype=np.float64))
+            if out.done:
+                break
+        step += 1
+        if out is not None and out.done:
+            break
+    ep.steps = step
+    if out is not None:
+        ep.success = bool(out.success)
+        ep.failed = bool(out.info.get("failed", False))
+    ep.stages_done = int(env.completed)
+    ep.wall_s = time.perf_counter() - t0
+    for c in copies:
+        c.close()
+    env.close()
+    return ep
+
+
+# ------------------------------------------------------------------------------------------------
+# judging E_feas against the labels
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman rank correlation with average ranks (nan when either side is constant)."""
+    if np.ptp(x) == 0 or np.ptp(y) == 0:
+        return math.nan
+    rx, ry = _ranks(np.asarray(x, dtype=np.float64)), _ranks(np.asarray(y, dtype=np.float64))
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def _ranks(v: np.ndarray) -> np.ndarray:
+    _, inv, counts = np.unique(v, return_inverse=True, return_counts=True)
+    ends = np.cumsum(counts)
+    return (ends - counts + (counts + 1) / 2.0)[inv]
+
+
+def energy_vs_labels(states: Sequence[LabelledState], field_name: str = "energy") -> dict[str, Any]:
+    """AUROC of E (bad vs good) over informative states, and the mean within-state Spearman of -E vs score."""
+    from physreflect_ros.core.calibration import auroc
+
+    bad_e, good_e, rhos = [], [], []
+    informative = 0
+    for st in states:
+        e = getattr(st, field_name)
+        if np.ptp(st.score) < 1e-9 or not np.all(np.isfinite(e)):
+            continue
+        informative += 1
+        good = st.score >= st.score.max() - 1e-9
+        good_e.append(e[good])
+        bad_e.append(e[~good])
+        r = spearman(-e, st.score)
+        if not math.isnan(r):
+            rhos.append(r)
+    out: dict[str, Any] = {"states": len(states), "informative_states": informative}
+    if informative:
+        out["auroc"] = auroc(np.concatenate(bad_e), np.concatenate(good_e))
+        out["spearman_mean"] = float(np.mean(rhos)) if rhos else math.nan
+    else:
+        out["auroc"] = math.nan
+        out["spearman_mean"] = math.nan
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# the study
+
+
+@dataclass
+class StudyConfig:
+    """What the selection study runs."""
+
+    tasks: tuple[str, ...]
+    seed: int = 560
+    episodes: int = 6
+    modes: tuple[str, ...] = MODES
+    lookahead: int = 8
+    max_steps: int = 0
+    workers: int = 1
+    models: str = "models"
+    execution: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from physreflect_ros.core.errors import ConfigError
+
+        bad = [m for m in self.modes if m not in MODES]
+        if bad or not self.modes:
+            msg = f"unknown mode(s) {bad}; known: {list(MODES)}"
+            raise ConfigError(msg)
+        if self.episodes < 1 or self.lookahead < 1 or self.workers < 1 or self.max_steps < 0:
+            msg = (f"episodes, lookahead and workers must be >= 1 and max_steps >= 0, got {self.episodes}, "
+                   f"{self.lookahead}, {self.workers}, {self.max_steps}")
+            raise ConfigError(msg)
+
+    def jobs(self) -> list[OracleJob]:
+        """Oracle jobs first (the long ones), then the rest."""
+        jobs = [OracleJob(t, m, self.seed, e) for m in self.modes for t in self.tasks for e in range(self.episodes)]
+        return sorted(jobs, key=lambda j: j.mode != "oracle")
+
+
+_CTRL: dict[str, Any] = {}
+
+
+def _controller(models: str, execution: dict[str, Any]) -> Any:
+    import json
+
+    key = json.dumps([models, execution], sort_keys=True)
+    if key not in _CTRL:
+        from physreflect_ros.core.controller import ExecutionConfig
+        from physreflect_ros.graph.factory import load_controller
+
+        _CTRL[key] = load_controller(models, ExecutionConfig(variant="no_reflection", **execution))
+    return _CTRL[key]
+
+
+def _run(args: tuple[OracleJob, StudyConfig]) -> OracleEpisode:
+    job, cfg = args
+    return run_study_episode(job, _controller(cfg.models, cfg.execution), lookahead=cfg.lookahead,
+                             max_steps=cfg.max_steps)
+
+
+def run_study(cfg: StudyConfig, on_episode: Callable[[OracleEpisode], None] | None = None) -> list[OracleEpisode]:
+    """Every job of the study, in worker processes when workers > 1."""
+    import multiprocessing as mp
+    import os
+
+    jobs = cfg.jobs()
+    done: list[OracleEpisode] = []
+
+    def take(ep: OracleEpisode) -> None:
+        done.append(ep)
+        if on_episode is not None:
+            on_episode(ep)
+
+    if cfg.workers == 1:
+        from physreflect_ros.graph.factory import set_single_thread
+
+        set_single_thread()
+        for j in jobs:
+            take(_run((j, cfg)))
+        return done
+    from physreflect_ros.eval.runner import THREAD_VARS, _worker_init
+
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
+    os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
+    try:
+        pool = mp.get_context("spawn").Pool(min(cfg.workers, len(jobs)), initializer=_worker_init)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    with pool:
+        for ep in pool.imap_unordered(_run, [(j, cfg) for j in jobs], chunksize=1):
+            take(ep)
+    return done
+
+
+def summarize(episodes: Sequence[OracleEpisode], tasks: Sequence[str], modes: Sequence[str]) -> dict[str, Any]:
+    """Per task and mode: success (Wilson CI), E_feas against the oracle's labels, the headroom each mode realizes."""
+    from physreflect_ros.eval.stats import wilson_interval
+
+    out: dict[str, Any] = {"tasks": {}, "modes": list(modes)}
+    for t in [*tasks, "all"]:
+        row: dict[str, Any] = {}
+        for m in modes:
+            eps = [e for e in episodes if e.job.mode == m and t in ("all", e.job.task)]
+            if not eps:
+                continue
+            n, k = len(eps), sum(e.success for e in eps)
+            lo, hi = wilson_interval(k, n)
+            row[m] = {"n": n, "success": k / n, "lo": lo, "hi": hi,
+                      "stages_mean": float(np.mean([e.stages_done for e in eps])),
+                      "nonfirst_share": float(sum(e.chosen_nonfirst for e in eps) / max(1, sum(e.steps for e in eps)))}
+        labelled = [s for e in episodes if e.job.mode == "oracle" and t in ("all", e.job.task)
+                    for s in e.labelled]
+        if labelled:
+            row["energy_vs_labels"] = energy_vs_labels(labelled, "energy")
+            row["first_step_energy_vs_labels"] = energy_vs_labels(labelled, "energy_first")
+        if "base" in row and "oracle" in row:
+            head = row["oracle"]["success"] - row["base"]["success"]
+            row["headroom"] = head
+            for m in modes:
+                if m not in ("base", "oracle") and m in row:
+                    row[m]["headroom_realized"] = ((row[m]["success"] - row["base"]["success"]) / head
+                                                   if head > 0 else math.nan)
+        out["tasks"][t] = row
+    return out
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """The study as a text table: success per mode, AUROC and Spearman of E on the oracle's labels."""
+    modes = summary["modes"]
+    head = f"{'task':14s}" + "".join(f"{m:>16s}" for m in modes) + f"{'AUROC E':>9s}{'AUROC E1':>9s}{'rho E':>7s}"
+    lines = [head]
+    for t, row in summary["tasks"].items():
+        cells = "".join(f"{100 * row[m]['success']:5.0f}% [{100 * row[m]['lo']:2.0f},{100 * row[m]['hi']:3.0f}]"
+                        if m in row else f"{'-':>16s}" for m in modes)
+        ev = row.get("energy_vs_labels", {})
+        e1 = row.get("first_step_energy_vs_labels", {})
+        lines.append(f"{t:14s}{cells}{ev.get('auroc', math.nan):9.3f}{e1.get('auroc', math.nan):9.3f}"
+                     f"{ev.get('spearman_mean', math.nan):7.2f}")
+    return "\n".join(lines)
