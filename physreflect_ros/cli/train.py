@@ -159,8 +159,22 @@ def register(subparsers: Any) -> None:
                     help="quantile of the successful episodes' candidate energies that tau_E is set to (default 0.95)")
     cp.add_argument("--out", required=True, type=Path,
                     help="output folder (full/ and ct/ written there; may equal --models)")
+    cp.add_argument("--save-steps", type=Path, default=None, metavar="NPZ",
+                    help="also write every step (s_t, a_t, s_t+1, the K candidates, episode, success) to NPZ")
     cp.add_argument("--json", action="store_true", help="print the reports as JSON")
     cp.set_defaults(func=_calibrate_policy)
+
+    rf = sub.add_parser(
+        "refit",
+        help="fine-tune F and G (not the policy) on the policy's own transitions (calibrate-policy --save-steps)",
+        description=_doc_of("physreflect_ros.core.refit"), formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    rf.add_argument("--models", type=Path, default=Path("models"), help="folder with full/ and ct/ (default models)")
+    rf.add_argument("--data", required=True, nargs="+", type=Path, help="policy_steps NPZ files")
+    rf.add_argument("--epochs", type=_positive_int, default=6, help="epochs (default 6)")
+    rf.add_argument("--lr", type=float, default=3e-4, help="learning rate (default 3e-4)")
+    rf.add_argument("--out", required=True, type=Path, help="output folder (full/ and ct/)")
+    rf.set_defaults(func=_refit)
 
     toy = sub.add_parser(
         "toy-data",
@@ -501,10 +515,15 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _policy_calibration_doc() -> str:
+    return _doc_of("physreflect_ros.eval.policy_calibration")
+
+
+def _doc_of(module: str) -> str:
+    """A module's docstring without importing it (torch stays out of `--help`)."""
     import ast
     import importlib.util
 
-    spec = importlib.util.find_spec("physreflect_ros.eval.policy_calibration")
+    spec = importlib.util.find_spec(module)
     if spec is None or spec.origin is None:
         return ""
     return ast.get_docstring(ast.parse(Path(spec.origin).read_text(encoding="utf-8"))) or ""
@@ -539,6 +558,12 @@ def _calibrate_policy(args: argparse.Namespace) -> int:
         data = collect_policy_steps(ctrl, tasks, args.seed, args.episodes, progress=tick)
     finally:
         bar.close()
+    if args.save_steps is not None:
+        # the policy's own transitions and candidates: data for a backbone refit on the policy's states
+        arr = data.arrays()
+        args.save_steps.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(args.save_steps, **arr, candidates=np.stack(data.candidates),
+                 success=np.array([data.episodes[int(e)]["success"] for e in arr["episode"]]))
     reports = {}
     for kind in ("full", "ct"):
         try:
@@ -577,6 +602,62 @@ def _calibrate_policy(args: argparse.Namespace) -> int:
               f"{100 * h['failed']['flagged_share']:.1f}%  -> {dst / 'checkpoint.pt'}")
     if args.json:
         print(json.dumps(jsonable(reports)))
+    return 0
+
+
+def _policy_dataset(paths: list[Path]) -> Any:
+    """TransitionDataset of policy_steps NPZ files (applied actions; episodes numbered apart per file)."""
+    from physreflect_ros.core.training import TransitionDataset, concat
+
+    parts = []
+    for i, p in enumerate(paths):
+        with np.load(p) as z:
+            parts.append(TransitionDataset(z["states"], z["applied"], z["next_states"],
+                                           z["episode"].astype(np.int64) + 1_000_000 * i, z["step"].astype(np.int64)))
+    return concat(parts)
+
+
+def _refit(args: argparse.Namespace) -> int:
+    import shutil
+
+    from physreflect_ros.core.checkpoint import save_checkpoint
+    from physreflect_ros.core.errors import CoreError
+    from physreflect_ros.core.refit import RefitConfig, refit_backbone
+    from physreflect_ros.eval.records import jsonable
+    from physreflect_ros.graph.factory import checkpoint_path, load_bundle, set_single_thread
+
+    set_single_thread()
+    try:
+        data = _policy_dataset(args.data)
+        cfg = RefitConfig(epochs=args.epochs, lr=args.lr)
+    except (CoreError, OSError, KeyError) as exc:
+        print(f"error: --data: {exc}", file=sys.stderr)
+        return 2
+    for kind in ("full", "ct"):
+        try:
+            bundle = load_bundle(args.models, kind)
+            metrics = refit_backbone(bundle, data, cfg, log=print)
+        except CoreError as exc:
+            print(f"error: {kind}: {exc}", file=sys.stderr)
+            return 1
+        metrics["data"] = [str(p) for p in args.data]
+        bundle.metrics = {**dict(bundle.metrics), "refit": metrics}
+        src, dst = checkpoint_path(args.models, kind).parent, args.out / kind
+        dst.mkdir(parents=True, exist_ok=True)
+        if dst.resolve() != src.resolve():
+            for f in src.iterdir():
+                if f.is_file() and f.name not in ("checkpoint.pt", "train_state.pt"):
+                    shutil.copy2(f, dst / f.name)
+        save_checkpoint(dst / "checkpoint.pt", bundle)
+        mpath = dst / "metrics.json"
+        doc = json.loads(mpath.read_text()) if mpath.is_file() else {}
+        doc["refit"] = jsonable(metrics)
+        mpath.write_text(json.dumps(doc, indent=2, default=float))
+        b, a = metrics["before"], metrics["after"]
+        print(f"{kind}: held-out forward MSE {b['forward_mse_normalized']:.4f} -> {a['forward_mse_normalized']:.4f}, "
+              f"inverse {b['inverse_mse_normalized']:.4f} -> {a['inverse_mse_normalized']:.4f} (normalized units) -> "
+              f"{dst / 'checkpoint.pt'}; "
+              "thresholds are stale: run `train calibrate-policy` on it")
     return 0
 
 

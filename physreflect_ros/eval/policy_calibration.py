@@ -37,7 +37,9 @@ class PolicySteps:
     """Every executed step of the policy's episodes, with the energies of the K-set it came from."""
 
     states: list[np.ndarray] = field(default_factory=list)
-    actions: list[np.ndarray] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)  # commanded (what F predicts from, online)
+    applied: list[np.ndarray] = field(default_factory=list)  # after the arm's clamps (what F and G fit)
+    step: list[int] = field(default_factory=list)
     next_states: list[np.ndarray] = field(default_factory=list)
     candidates: list[np.ndarray] = field(default_factory=list)  # (K,H,A) per step
     episode: list[int] = field(default_factory=list)
@@ -47,6 +49,7 @@ class PolicySteps:
     def arrays(self) -> dict[str, np.ndarray]:
         """Stacked arrays."""
         return {"states": np.stack(self.states), "actions": np.stack(self.actions),
+                "applied": np.stack(self.applied), "step": np.asarray(self.step),
                 "next_states": np.stack(self.next_states), "episode": np.asarray(self.episode),
                 "stage_advanced": np.asarray(self.stage_advanced, dtype=bool)}
 
@@ -76,6 +79,8 @@ def collect_policy_steps(controller: Any, tasks: Sequence[str], seed: int, episo
                 res = env.step(np.asarray(a, dtype=np.float64))
                 out.states.append(s)
                 out.actions.append(np.asarray(a, dtype=np.float32))
+                out.applied.append(np.asarray(res.info["action_applied"], dtype=np.float32))
+                out.step.append(step)
                 out.next_states.append(env.abstract_state())
                 out.candidates.append(cands[:, : cfg.horizon])
                 out.episode.append(eid)
