@@ -42,7 +42,8 @@ def test_refit_changes_f_and_g_only_and_reports_held_out_errors(policy_data: Tra
         assert any(not torch.equal(f0[k], bundle.forward_state[k]) for k in f0)
         assert any(not torch.equal(g0[k], bundle.inverse_state[k]) for k in g0)
         assert all(torch.equal(p0[k], bundle.policy_state[k]) for k in p0), "the policy must not move"
-        assert np.isfinite(bundle.build_scorer().score(policy_data.states[0], policy_data.actions[None, :8]).energies).all()
+        e = bundle.build_scorer().score(policy_data.states[0], policy_data.actions[None, :8]).energies
+        assert np.isfinite(e).all()
 
 
 def test_refit_refuses_bad_config_and_too_little_data(policy_data: TransitionDataset) -> None:
