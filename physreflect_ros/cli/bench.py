@@ -79,6 +79,7 @@ def run_selection_bench(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from physreflect_ros.core.errors import ConfigError
+    from physreflect_ros.eval.errors import EvalConfigError
     from physreflect_ros.eval.oracle import MODES, StudyConfig, format_table, run_study, summarize
     from physreflect_ros.eval.records import TASKS, jsonable
     from physreflect_ros.eval.runner import parse_names
@@ -90,7 +91,7 @@ def run_selection_bench(args: argparse.Namespace) -> int:
         execution, _ = execution_params(args.params)
         cfg = StudyConfig(tasks, args.seed, args.episodes, modes, args.lookahead, args.max_steps, args.workers,
                           str(args.models), execution)
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, EvalConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = args.out

@@ -152,7 +152,8 @@ def register(subparsers: Any) -> None:
     )
     cp.add_argument("--models", type=Path, default=Path("models"), help="folder with full/ and ct/ (default models)")
     cp.add_argument("--tasks", default="all", help="comma list of tasks, or 'all' (default)")
-    cp.add_argument("--seed", type=int, default=557, help="base seed of the scenes (default 557, a development seed)")
+    cp.add_argument("--seeds", default="557", help="base seed(s) of the scenes, comma list (default 557, a development "
+                    "seed; never the report's)")
     cp.add_argument("--episodes", type=_positive_int, default=20, help="episodes per task (default 20; half held out)")
     cp.add_argument("--quantile", type=float, default=0.95, help="nominal quantile of tau_delta (default 0.95)")
     cp.add_argument("--tau-e-quantile", type=float, default=0.95,
@@ -537,25 +538,27 @@ def _calibrate_policy(args: argparse.Namespace) -> int:
     from physreflect_ros.core.checkpoint import save_checkpoint
     from physreflect_ros.core.controller import ExecutionConfig
     from physreflect_ros.core.errors import CoreError
+    from physreflect_ros.eval.errors import EvalConfigError
     from physreflect_ros.eval.policy_calibration import collect_policy_steps, fit_thresholds
     from physreflect_ros.eval.records import TASKS, jsonable
-    from physreflect_ros.eval.runner import parse_names
+    from physreflect_ros.eval.runner import parse_names, parse_seeds
     from physreflect_ros.graph.factory import checkpoint_path, load_bundle, load_controller
 
     try:
         tasks = parse_names(args.tasks, TASKS, "task")
+        seeds = parse_seeds(args.seeds)
         ctrl = load_controller(args.models, ExecutionConfig(variant="no_reflection"))
-    except (CoreError, ValueError) as exc:
+    except (CoreError, EvalConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    bar = tqdm(total=len(tasks) * args.episodes, desc="policy episodes", unit="ep", file=sys.stderr)
+    bar = tqdm(total=len(tasks) * len(seeds) * args.episodes, desc="policy episodes", unit="ep", file=sys.stderr)
 
     def tick(rec: dict[str, Any]) -> None:
         bar.set_postfix_str(f"{rec['task']} {'ok' if rec['success'] else 'fail'}", refresh=False)
         bar.update(1)
 
     try:
-        data = collect_policy_steps(ctrl, tasks, args.seed, args.episodes, progress=tick)
+        data = collect_policy_steps(ctrl, tasks, seeds, args.episodes, progress=tick)
     finally:
         bar.close()
     if args.save_steps is not None:
@@ -572,7 +575,7 @@ def _calibrate_policy(args: argparse.Namespace) -> int:
         except CoreError as exc:
             print(f"error: {kind}: {exc}", file=sys.stderr)
             return 1
-        rep = {**fit["report"], "previous_tau_e": bundle.tau_e, "seed": args.seed, "tasks": list(tasks),
+        rep = {**fit["report"], "previous_tau_e": bundle.tau_e, "seeds": list(seeds), "tasks": list(tasks),
                "episodes_per_task": args.episodes}
         bundle.tau_delta, bundle.tau_e = fit["tau_delta"], fit["tau_e"]
         bundle.metrics = {**dict(bundle.metrics), "policy_calibration": rep}

@@ -3,8 +3,10 @@
 At every decision step of a closed-loop episode the policy draws K candidates (the first attempt of
 the feasibility loop: same K, H, temperature and seeds as no_reflection). For the oracle, the
 simulator is copied K times, candidate i's executed action(s) run in copy i, and then the policy
-itself continues in every copy for `lookahead` steps (one batched draw per step for all K copies).
-Candidate i's score is what happened in its copy:
+itself continues in every copy for `lookahead` steps, with common random numbers: copy i's t-th
+draw uses the same random stream for every candidate, so two copies differ by what the candidate
+did, not by the continuation's luck (without them the best of K noisy rollouts is mostly the
+luckiest one). Candidate i's score is what happened in its copy:
 
     score = stages completed in the window (+1 if the task succeeded) - 2 if the task failed
             (drop, jam, out of the workspace: Task.failed) + 0.5 * how early the first stage came
@@ -121,7 +123,7 @@ class Snapshot:
 
 
 def label_candidates(copies: Sequence[Any], snap: Snapshot, candidates: np.ndarray, policy: Any, instruction: str,
-                     *, execute_steps: int, lookahead: int, temperature: float, rng: np.random.Generator,
+                     *, execute_steps: int, lookahead: int, temperature: float, seed: int,
                      limit: int) -> np.ndarray:
     """Scores (K,) of the candidates, each run in its own copy of the env and followed by the policy."""
     k = candidates.shape[0]
@@ -159,10 +161,11 @@ def label_candidates(copies: Sequence[Any], snap: Snapshot, candidates: np.ndarr
         live = [i for i in range(k) if not done[i]]
         if not live:
             break
-        states = np.stack([copies[i].abstract_state() for i in live])
-        acts = policy._draw(states, instruction, float(temperature), rng)  # one batched draw for every copy
-        for j, i in enumerate(live):
-            advance(i, acts[j, 0], t)
+        for i in live:
+            # the same stream for every copy at step t (common random numbers)
+            rng = np.random.default_rng([seed & 0xFFFFFFFF, t])
+            act = policy._draw(copies[i].abstract_state()[None], instruction, float(temperature), rng)
+            advance(i, act[0, 0], t)
     return score_outcomes(gained, first_at, success, failed, clamped, window=lookahead)
 
 
@@ -212,10 +215,9 @@ def run_study_episode(job: OracleJob, controller: Any, *, lookahead: int = 8, ma
         scores = None
         if job.mode == "oracle":
             e_first = controller.scorer.score(s, cands[:, : cfg.execute_steps]).energies.astype(np.float64)
-            rng = np.random.default_rng([job.sim_seed & 0xFFFFFFFF, step, 0x0A1])
             scores = label_candidates(copies, Snapshot(env), cands, controller.policy, req.instruction,
                                       execute_steps=cfg.execute_steps, lookahead=lookahead,
-                                      temperature=req.temperature, rng=rng, limit=limit)
+                                      temperature=req.temperature, seed=req.seed, limit=limit)
             ep.labelled.append(LabelledState(energies, e_first, scores, env.completed, s, cands))
         i = choose(job.mode, energies, controller.tau_e, scores)
         ep.chosen_nonfirst += int(i != 0)

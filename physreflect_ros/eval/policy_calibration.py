@@ -54,7 +54,7 @@ class PolicySteps:
                 "stage_advanced": np.asarray(self.stage_advanced, dtype=bool)}
 
 
-def collect_policy_steps(controller: Any, tasks: Sequence[str], seed: int, episodes: int, *,
+def collect_policy_steps(controller: Any, tasks: Sequence[str], seed: int | Sequence[int], episodes: int, *,
                          max_steps: int = 0, progress: Callable[[dict[str, Any]], None] | None = None) -> PolicySteps:
     """Run the controller's policy closed loop (first candidate of each K-set executed) and keep every step."""
     from physreflect_ros.graph.episode import episode_seed
@@ -62,38 +62,40 @@ def collect_policy_steps(controller: Any, tasks: Sequence[str], seed: int, episo
 
     out = PolicySteps()
     cfg = controller.config
-    for task in tasks:
-        for e in range(episodes):
-            sim_seed = episode_seed(seed, task, e)
-            env = make_env(task, sim_seed, None)
-            env.reset()
-            controller.start_episode(sim_seed, env.instruction)
-            limit = env.max_steps if not max_steps else min(max_steps, env.max_steps)
-            eid = len(out.episodes)
-            step, res = 0, None
-            while env.step_count < limit:
-                s = env.abstract_state()
-                cands = controller.sample(s, controller.sample_request(step, 0))
-                a = cands[0, 0]
-                before = env.completed
-                res = env.step(np.asarray(a, dtype=np.float64))
-                out.states.append(s)
-                out.actions.append(np.asarray(a, dtype=np.float32))
-                out.applied.append(np.asarray(res.info["action_applied"], dtype=np.float32))
-                out.step.append(step)
-                out.next_states.append(env.abstract_state())
-                out.candidates.append(cands[:, : cfg.horizon])
-                out.episode.append(eid)
-                out.stage_advanced.append(env.completed > before)
-                step += 1
-                if res.done:
-                    break
-            rec = {"task": task, "sim_seed": sim_seed, "episode": e, "success": bool(res and res.success),
-                   "failed": bool(res and res.info.get("failed", False)), "steps": step}
-            out.episodes.append(rec)
-            env.close()
-            if progress is not None:
-                progress(rec)
+    seeds = [seed] if isinstance(seed, int) else list(seed)
+    # one episode of each (task, base seed, index)
+    for task, base_seed, e in ((t, b, e) for t in tasks for b in seeds for e in range(episodes)):
+        sim_seed = episode_seed(base_seed, task, e)
+        env = make_env(task, sim_seed, None)
+        env.reset()
+        controller.start_episode(sim_seed, env.instruction)
+        limit = env.max_steps if not max_steps else min(max_steps, env.max_steps)
+        eid = len(out.episodes)
+        step, res = 0, None
+        while env.step_count < limit:
+            s = env.abstract_state()
+            cands = controller.sample(s, controller.sample_request(step, 0))
+            a = cands[0, 0]
+            before = env.completed
+            res = env.step(np.asarray(a, dtype=np.float64))
+            out.states.append(s)
+            out.actions.append(np.asarray(a, dtype=np.float32))
+            out.applied.append(np.asarray(res.info["action_applied"], dtype=np.float32))
+            out.step.append(step)
+            out.next_states.append(env.abstract_state())
+            out.candidates.append(cands[:, : cfg.horizon])
+            out.episode.append(eid)
+            out.stage_advanced.append(env.completed > before)
+            step += 1
+            if res.done:
+                break
+        rec = {"task": task, "seed": base_seed, "sim_seed": sim_seed, "episode": e,
+               "success": bool(res and res.success), "failed": bool(res and res.info.get("failed", False)),
+               "steps": step}
+        out.episodes.append(rec)
+        env.close()
+        if progress is not None:
+            progress(rec)
     return out
 
 

@@ -96,10 +96,14 @@ def test_oracle_labels_and_episode_on_the_committed_models() -> None:
 
     def label() -> np.ndarray:
         return label_candidates(copies, Snapshot(env), cands, ctrl.policy, env.instruction, execute_steps=1,
-                                lookahead=3, temperature=1.0, rng=np.random.default_rng(0), limit=env.max_steps)
+                                lookahead=3, temperature=1.0, seed=5, limit=env.max_steps)
 
     a, b = label(), label()
-    assert a.shape == (4,) and np.array_equal(a, b), "labels are a function of the state and the rng"
+    assert a.shape == (4,) and np.array_equal(a, b), "labels are a function of the state and the seed"
+    same = np.repeat(cands[:1], 4, axis=0)
+    s = label_candidates(copies, Snapshot(env), same, ctrl.policy, env.instruction, execute_steps=1, lookahead=3,
+                         temperature=1.0, seed=5, limit=env.max_steps)
+    assert np.all(s == s[0]), "common random numbers: the same candidate scores the same in every copy"
     assert env.step_count == 0, "labelling must not move the real episode"
     ep = run_study_episode(OracleJob("table_busy", "oracle", 7, 0), ctrl, lookahead=2, max_steps=5)
     assert ep.steps == 5 and len(ep.labelled) == 5 and ep.labelled[0].score.shape == (4,)
