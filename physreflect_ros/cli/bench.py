@@ -55,9 +55,61 @@ def register(subparsers: Any) -> None:
     sel.add_argument("--models", type=Path, default=Path("models"), help="checkpoint folder")
     sel.add_argument("--params", type=Path, action="append", default=[], metavar="FILE",
                      help="parameter file read after params/<node>.yaml (K, H, temperature, ...), as eval does")
-    sel.add_argument("--out", type=Path, default=None, help="folder for episodes.jsonl and summary.json")
+    sel.add_argument("--out", type=Path, default=None,
+                     help="folder for episodes.jsonl, summary.json and labels/ (each oracle episode's labelled states)")
+    sel.add_argument("--rescore", type=Path, default=None, metavar="DIR",
+                     help="run nothing: judge --models' energies (full and ct) on the labels a previous study saved "
+                          "in DIR (the same states and candidates)")
     sel.add_argument("--json", action="store_true", help="print the summary as JSON")
     sel.set_defaults(func=run_selection_bench)
+
+
+def _rescore(args: argparse.Namespace) -> int:
+    """AUROC and rank correlation of each checkpoint's E_feas on saved oracle labels."""
+    import math
+    import sys
+
+    from physreflect_ros.core.errors import ConfigError
+    from physreflect_ros.eval.oracle import energy_vs_labels, load_labels, rescore
+    from physreflect_ros.eval.records import jsonable
+    from physreflect_ros.graph.factory import load_bundle, set_single_thread
+
+    set_single_thread()
+    try:
+        by_task = load_labels(args.rescore)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    doc: dict[str, Any] = {"labels": str(args.rescore), "models": str(args.models), "kinds": {}}
+    for kind in ("full", "ct"):
+        scorer = load_bundle(args.models, kind).build_scorer()
+        rows = {}
+        for task, states in [*by_task.items(), ("all", [s for v in by_task.values() for s in v])]:
+            again = rescore(states, scorer)
+            rows[task] = {"E": energy_vs_labels(again), "E_first": energy_vs_labels(again, "energy_first")}
+        doc["kinds"][kind] = rows
+    if args.json:
+        print(json.dumps(jsonable(doc)))
+        return 0
+    print(f"{'kind':6s}{'task':15s}{'states':>8s}{'inform.':>9s}{'AUROC E':>9s}{'AUROC E1':>10s}{'rho E':>8s}")
+    for kind, rows in doc["kinds"].items():
+        for task, r in rows.items():
+            e, e1 = r["E"], r["E_first"]
+            print(f"{kind:6s}{task:15s}{e['states']:8d}{e['informative_states']:9d}{e.get('auroc', math.nan):9.3f}"
+                  f"{e1.get('auroc', math.nan):10.3f}{e.get('spearman_mean', math.nan):8.2f}")
+    return 0
+
+
+def _save_labels(path: Path, ep: Any) -> None:
+    """One oracle episode's labelled states (s_t, the K candidates, E, E of the first step, scores)."""
+    import numpy as np
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lab = ep.labelled
+    np.savez(path, task=ep.job.task, sim_seed=ep.job.sim_seed, stage=np.array([st.stage for st in lab]),
+             energy=np.stack([st.energy for st in lab]), energy_first=np.stack([st.energy_first for st in lab]),
+             score=np.stack([st.score for st in lab]), state=np.stack([st.state for st in lab]),
+             candidates=np.stack([st.candidates for st in lab]))
 
 
 def selection_doc() -> str:
@@ -85,6 +137,8 @@ def run_selection_bench(args: argparse.Namespace) -> int:
     from physreflect_ros.eval.runner import parse_names
     from physreflect_ros.graph.params import execution_params
 
+    if args.rescore is not None:
+        return _rescore(args)
     try:
         tasks = parse_names(args.tasks, TASKS, "task")
         modes = parse_names(args.modes, MODES, "mode")
@@ -108,6 +162,8 @@ def run_selection_bench(args: argparse.Namespace) -> int:
         if log is not None:
             log.write(json.dumps(ep.summary()) + "\n")
             log.flush()
+            if ep.labelled:  # each oracle episode's labels as it ends, so an interrupted study keeps them
+                _save_labels(out / "labels" / f"{ep.job.task}_{ep.job.seed}_{ep.job.episode}.npz", ep)
 
     try:
         episodes = run_study(cfg, on_episode)
@@ -120,16 +176,6 @@ def run_selection_bench(args: argparse.Namespace) -> int:
                          "lookahead": cfg.lookahead, "max_steps": cfg.max_steps, "models": cfg.models,
                          "execution": execution, "wall_s": round(time.perf_counter() - t0, 1)}
     if out is not None:
-        import numpy as np
-
-        lab = [(ep, st) for ep in episodes for st in ep.labelled]
-        if lab:  # the oracle's labels, to judge other scores offline (one row per labelled state)
-            np.savez(out / "labels.npz", task=np.array([ep.job.task for ep, _ in lab]),
-                     sim_seed=np.array([ep.job.sim_seed for ep, _ in lab]),
-                     stage=np.array([st.stage for _, st in lab]), energy=np.stack([st.energy for _, st in lab]),
-                     energy_first=np.stack([st.energy_first for _, st in lab]),
-                     score=np.stack([st.score for _, st in lab]), state=np.stack([st.state for _, st in lab]),
-                     candidates=np.stack([st.candidates for _, st in lab]))
         (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2) + "\n")
     if args.json:
         print(json.dumps(jsonable(summary)))

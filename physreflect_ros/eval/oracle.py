@@ -425,3 +425,37 @@ def format_table(summary: dict[str, Any]) -> str:
         lines.append(f"{t:14s}{cells}{ev.get('auroc', math.nan):9.3f}{e1.get('auroc', math.nan):9.3f}"
                      f"{ev.get('spearman_mean', math.nan):7.2f}")
     return "\n".join(lines)
+
+
+def load_labels(folder: Any) -> dict[str, list[LabelledState]]:
+    """The labelled states `bench selection --out` saved under folder/labels, by task."""
+    from pathlib import Path
+
+    out: dict[str, list[LabelledState]] = {}
+    files = sorted(Path(folder).glob("labels/*.npz"))
+    if not files:
+        from physreflect_ros.core.errors import ConfigError
+
+        msg = f"no labels under {Path(folder) / 'labels'} (run `physreflect bench selection --out {folder}` first)"
+        raise ConfigError(msg)
+    for f in files:
+        with np.load(f) as z:
+            task = str(z["task"])
+            for i in range(len(z["score"])):
+                out.setdefault(task, []).append(LabelledState(
+                    z["energy"][i], z["energy_first"][i], z["score"][i], int(z["stage"][i]), z["state"][i],
+                    z["candidates"][i]))
+    return out
+
+
+def rescore(states: Sequence[LabelledState], scorer: Any, execute_steps: int = 1) -> list[LabelledState]:
+    """The same labelled states with another scorer's energies (a selector judged on the same candidates)."""
+    out = []
+    for st in states:
+        if st.state is None or st.candidates is None:
+            msg = "these labels carry no states and candidates to rescore"
+            raise ValueError(msg)
+        e = scorer.score(st.state, st.candidates).energies.astype(np.float64)
+        e1 = scorer.score(st.state, st.candidates[:, :execute_steps]).energies.astype(np.float64)
+        out.append(LabelledState(e, e1, st.score, st.stage, st.state, st.candidates))
+    return out

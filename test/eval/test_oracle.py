@@ -107,3 +107,22 @@ def test_oracle_labels_and_episode_on_the_committed_models() -> None:
     assert env.step_count == 0, "labelling must not move the real episode"
     ep = run_study_episode(OracleJob("table_busy", "oracle", 7, 0), ctrl, lookahead=2, max_steps=5)
     assert ep.steps == 5 and len(ep.labelled) == 5 and ep.labelled[0].score.shape == (4,)
+
+
+def test_labels_round_trip_and_rescore(tmp_path: Path) -> None:
+    if not (ROOT / "models" / "full" / "checkpoint.pt").is_file():
+        pytest.skip("the committed models are missing")
+    from physreflect_ros.cli.bench import _save_labels
+    from physreflect_ros.core.controller import ExecutionConfig
+    from physreflect_ros.eval.oracle import load_labels, rescore
+    from physreflect_ros.graph.factory import load_controller
+
+    ctrl = load_controller(ROOT / "models", ExecutionConfig(variant="no_reflection", k=3))
+    ep = run_study_episode(OracleJob("shelf_insert", "oracle", 2, 0), ctrl, lookahead=2, max_steps=3)
+    _save_labels(tmp_path / "labels" / "x.npz", ep)
+    back = load_labels(tmp_path)["shelf_insert"]
+    assert len(back) == 3 and np.array_equal(back[0].score, ep.labelled[0].score)
+    again = rescore(back, ctrl.scorer)
+    assert np.allclose(again[0].energy, ep.labelled[0].energy), "the same scorer gives the same energies"
+    with pytest.raises(ConfigError, match="no labels"):
+        load_labels(tmp_path / "empty")
