@@ -16,11 +16,11 @@ policy_sampler:
     # resampling attempts when min E > tau_E [0, 20]
     max_resamples: 2
     # what to execute when no attempt is feasible: relax (lowest energy seen), hold, or policy (the policy's own first candidate) (one of: relax, hold, policy)
-    fallback: "relax"
+    fallback: "policy"
     # multiply the checkpoint's tau_E [0.01, 100.0]
     tau_e_scale: 1.0
     # which candidate under tau_E: argmin (Algorithm 2) or first_feasible (the first in the policy's sampling order) (one of: argmin, first_feasible)
-    selection: "argmin"
+    selection: "first_feasible"
     # guidance from the rule reflector or the learned R_omega of `train phase2` (one of: rule, learned)
     reflector: "rule"
     # train phase2 output folder (reflector.pt, policy.pt) used when reflector is learned

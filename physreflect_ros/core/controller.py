@@ -40,10 +40,14 @@ class ExecutionConfig:
     execute_steps: int = 1  # actions executed per decision (receding horizon)
     temperature: float = 1.0
     max_resamples: int = 2
-    fallback: str = "relax"
+    # the policy's own first candidate when nothing passes: argmin E over every attempt (relax)
+    # picked the smallest motion, the hesitation this policy already has (models/README.md)
+    fallback: str = "policy"
     max_k: int = 128  # cap when guidance raises K
     tau_e_scale: float = 1.0  # multiply the checkpoint's tau_E (1.0 = as calibrated)
-    selection: str = "argmin"  # which feasible candidate: argmin (Algorithm 2) or first_feasible
+    # which feasible candidate: first_feasible keeps the policy's order (the filter only removes what
+    # E rejects), argmin is Algorithm 2's; on this policy's candidates E does not rank outcomes
+    selection: str = "first_feasible"
 
     def __post_init__(self) -> None:
         self.variant_cfg: VariantConfig = variant_config(self.variant)

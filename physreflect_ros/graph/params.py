@@ -75,10 +75,10 @@ DECISION_PARAMS = (
     Param("execute_steps", 1, "actions executed per decision (receding horizon)", low=1, high=64),
     Param("temperature", 1.0, "sampling temperature", low=0.01, high=10.0),
     Param("max_resamples", 2, "resampling attempts when min E > tau_E", low=0, high=20),
-    Param("fallback", "relax", "what to execute when no attempt is feasible: relax (lowest energy seen), hold, "
+    Param("fallback", "policy", "what to execute when no attempt is feasible: relax (lowest energy seen), hold, "
           "or policy (the policy's own first candidate)", choices=FALLBACKS),
     Param("tau_e_scale", 1.0, "multiply the checkpoint's tau_E", low=0.01, high=100.0),
-    Param("selection", "argmin", "which candidate under tau_E: argmin (Algorithm 2) or first_feasible (the first "
+    Param("selection", "first_feasible", "which candidate under tau_E: argmin (Algorithm 2) or first_feasible (the first "
           "in the policy's sampling order)", choices=SELECTION_RULES),
     Param("reflector", "rule", "guidance from the rule reflector or the learned R_omega of `train phase2`",
           choices=REFLECTORS),
