@@ -25,7 +25,9 @@ def pipeline(tmp_path_factory: pytest.TempPathFactory) -> Path:
     if not (MODELS / "full" / "checkpoint.pt").is_file():
         pytest.skip("the committed models/full checkpoint is missing")
     root = tmp_path_factory.mktemp("phase2")
-    assert main(["collect-failures", "--task", TASK, "--episodes", "2", "--disturb", "mild", "--max-steps", "15",
+    # strong: with tau_delta fitted to the policy's clean successful runs, mild noise alone flags too
+    # few of 30 steps to train on (1); strong's pushes and slips flag 8 of 30
+    assert main(["collect-failures", "--task", TASK, "--episodes", "2", "--disturb", "strong", "--max-steps", "20",
                  "--models", str(MODELS), "--out", str(root / "bags"), "--no-progress"]) == 0
     assert main(["replay", str(root / "bags"), "--out", str(root / "d_fail"), "--flagged", "--no-progress"]) == 0
     assert main(["train", "phase2", "--d-fail", str(root / "d_fail"), "--models", str(MODELS), "--out",
@@ -40,7 +42,7 @@ def test_collected_bags_name_their_variant_and_disturbance_level(pipeline: Path)
     meta = read_metadata(pipeline / "bags" / TASK)
     assert meta is not None
     info = json.loads(meta["custom_data"]["physreflect.collect"])
-    assert info["variant"] == "no_reflection" and info["disturbances"] == "mild"
+    assert info["variant"] == "no_reflection" and info["disturbances"] == "strong"
     summary = json.loads((pipeline / "bags" / "collect_failures.json").read_text())
     assert summary["tasks"][TASK]["episodes"] == 2
 
@@ -125,13 +127,14 @@ def test_learned_reflector_through_load_controller_and_the_runner(pipeline: Path
 
         assert type(ctrl.policy) is type(load_guided_policy(out / "policy.pt", ctrl.spec))
     recs: list[dict] = []
-    res = run_episode(TASK, 3, controller=ctrl, disturbances="mild", max_steps=8,
+    res = run_episode(TASK, 3, controller=ctrl, disturbances="strong", max_steps=20,
                       sink=lambda _t, _ty, p, _s: recs.append(p))
-    assert res.reflections > 0, "no discrepancy fired in 8 disturbed steps"
+    assert res.reflections > 0, "no discrepancy fired in 20 disturbed steps"
     assert {r["new_guidance_token"] for r in recs if r["reflection_triggered"]} <= set(TOKENS)
-    # the -R ablation ignores the reflector (and keeps the checkpoint's policy); the rule reflector by default
+    # the -R ablation ignores the reflector but runs the same policy (a Phase II one too); the rule
+    # reflector by default
     plain = load_controller(MODELS, ExecutionConfig(variant="no_reflection"), reflector_path=out)
-    assert plain.reflector is None
+    assert plain.reflector is None and type(plain.policy) is type(ctrl.policy)
     assert isinstance(load_controller(MODELS, ExecutionConfig(variant="full")).reflector, RuleReflector)
 
 

@@ -16,6 +16,6 @@ float32[] predicted_next_state  # shape (D,): s_hat after execute_steps actions,
 uint32 attempts                 # sampling attempts at this step (1 = no resample)
 bool feasible                   # energy <= tau_e (true when not scored)
 float32 tau_e                   # feasibility threshold in force
-string fallback                 # "" normal; "relax" or "hold" when no attempt was feasible
+string fallback                 # "" normal; "relax", "hold" or "policy" when no attempt was feasible
 string instruction              # instruction the segment was sampled with (l or l (+) g)
 string guidance_token           # guidance token in force when it was sampled ("" none)

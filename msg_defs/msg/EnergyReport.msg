@@ -14,7 +14,7 @@ float32 min_energy              # E^{(i*)}
 float32 tau_e                   # feasibility threshold tau_E in force for this decision
 bool feasible                   # min_energy <= tau_e
 bool resample_requested         # true: the scorer asked policy_sampler for another attempt
-string fallback                 # "" normal; "relax": best over attempts accepted above tau_E; "hold": hold position
+string fallback                 # "" normal; "relax": best over attempts accepted above tau_E; "hold": hold position; "policy": the policy's own first candidate
 float32[] predicted_states      # shape (K, H, D) or (1, H, D) of the chosen one (see predicted_count): s_hat_{t+1..t+H}
 uint32 predicted_count          # how many candidates predicted_states covers (K, or 1 = chosen only)
 string variant                  # ablation variant: base, no_reflection, no_feasibility, no_cycle_training, full

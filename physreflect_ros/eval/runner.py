@@ -307,7 +307,7 @@ def build_record(job: Job, cfg_d: Mapping[str, Any], *, success: bool, failed: b
     st = collector.steps
     scored = sum(1 for e in st["energy"] if e is not None)
     above = sum(1 for e, f in zip(st["energy"], st["feasible"], strict=True) if e is not None and not f)
-    # the selector flags a step infeasible only when it selects by energy (relax/hold fallback); without
+    # the selector flags a step infeasible only when it selects by energy (relax/hold/policy fallback); without
     # selection every executed segment is "accepted", whatever its energy: above_tau_e_steps counts both alike
     selects = False
     if job.variant != EXPERT:

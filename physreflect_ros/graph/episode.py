@@ -54,7 +54,7 @@ class EpisodeResult:
     resamples: int = 0
     reflections: int = 0
     discrepancies: int = 0
-    infeasible_steps: int = 0  # executed with energy above tau_E (relax/hold fallback)
+    infeasible_steps: int = 0  # executed with energy above tau_E (relax/hold/policy fallback)
     clamped_steps: int = 0
     events: list[dict[str, Any]] = field(default_factory=list)
     failed: bool = False

@@ -78,8 +78,8 @@ DECISION_PARAMS = (
     Param("fallback", "policy", "what to execute when no attempt is feasible: relax (lowest energy seen), hold, "
           "or policy (the policy's own first candidate)", choices=FALLBACKS),
     Param("tau_e_scale", 1.0, "multiply the checkpoint's tau_E", low=0.01, high=100.0),
-    Param("selection", "first_feasible", "which candidate under tau_E: argmin (Algorithm 2) or first_feasible (the first "
-          "in the policy's sampling order)", choices=SELECTION_RULES),
+    Param("selection", "first_feasible", "which candidate under tau_E: argmin (Algorithm 2) or first_feasible "
+          "(the first in the policy's sampling order)", choices=SELECTION_RULES),
     Param("reflector", "rule", "guidance from the rule reflector or the learned R_omega of `train phase2`",
           choices=REFLECTORS),
     Param("reflector_path", "models/reflector",

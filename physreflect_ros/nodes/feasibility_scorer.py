@@ -3,7 +3,7 @@
 For each CandidateSet: the consistency energies (core FeasibilityScorer) -> EnergyReport; the
 core Selector decides: execute the lowest-energy feasible candidate (ActionSegment, with F's
 predicted next state for the reflector), ask policy_sampler for another attempt
-(ResampleRequest, bounded by max_resamples), or fall back (relax / hold). Mis-sized, NaN or
+(ResampleRequest, bounded by max_resamples), or fall back (relax / hold / policy). Mis-sized, NaN or
 out-of-sequence candidate sets are rejected with a logged reason and counted.
 """
 

@@ -1,4 +1,4 @@
-"""Algorithm 2 selection: argmin, bounded resampling, relax/hold fallbacks, variants."""
+"""Algorithm 2 selection: argmin, bounded resampling, relax/hold/policy fallbacks, variants."""
 
 from __future__ import annotations
 
@@ -79,6 +79,19 @@ def test_bounded_then_relax_takes_best_over_all_attempts() -> None:
     assert seen == [0, 1, 2]  # bounded: the 4th (feasible) set is never drawn
     assert (r.attempt, r.index, r.attempts, r.feasible, r.fallback) == (1, 1, 3, False, Fallback.RELAX)
     assert r.energy == 2.5 and r.segment[0, 0] == 2.5
+
+
+def test_policy_fallback_executes_the_policys_own_first_candidate() -> None:
+    seen, sample = sampler_of(sets([5.0, 4.0], [3.0, 2.5], [6.0]))
+    r = select_candidate(
+        np.zeros(1), sample, FirstActionScorer(),
+        SelectionConfig(tau_e=1.0, max_resamples=2, fallback="policy", rule="first_feasible"),
+    )
+    assert seen == [0, 1, 2]
+    # not the lowest energy seen (2.5, attempt 1): the first attempt's first candidate, flagged infeasible
+    assert (r.attempt, r.index, r.attempts, r.feasible, r.fallback) == (0, 0, 3, False, Fallback.POLICY)
+    assert r.energy == 5.0 and r.segment[0, 0] == 5.0 and len(r.energies) == 3
+    np.testing.assert_allclose(r.predicted_next_state, [5.0])
 
 
 def test_hold_fallback() -> None:

@@ -217,11 +217,12 @@ def test_correction_search_on_real_policy_failures() -> None:
         pytest.skip("the committed models/full checkpoint is missing")
     ctrl = load_controller(models, ExecutionConfig(variant="no_reflection"))
     # the first policy episode (of a few; which one depends on the committed checkpoint) with a
-    # flagged step gives the failures
+    # flagged step gives the failures; with tau_delta fitted to the policy's successful runs the
+    # first flags come at the handle, 58-103 steps in
     flagged: list[dict] = []
     for seed in range(5, 11):
         recs: list[dict] = []
-        run_episode("drawer_cycle", seed, controller=ctrl, max_steps=30,
+        run_episode("drawer_cycle", seed, controller=ctrl, max_steps=120,
                     sink=lambda _t, _ty, p, _s, out=recs: out.append(p))
         flagged = [r for r in recs if r["discrepancy"]][:2]
         if flagged:
