@@ -166,3 +166,31 @@ def test_phase1_set_overrides_a_config_key_and_names_bad_ones(
     assert "--set expects KEY=VALUE, got 'epochs_joint'" in capsys.readouterr().err
     assert main([*args, "--out", str(tmp_path / "y"), "--set", "no_such_key=1"]) != 0
     assert "unknown Phase1Config keys ['no_such_key']" in capsys.readouterr().err
+
+
+def test_calibrate_policy_and_refit_on_the_committed_models(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`train calibrate-policy` fits the thresholds (weights unchanged); `train refit` moves F and G only."""
+    models = Path(__file__).resolve().parents[1] / "models"
+    if not (models / "ct" / "checkpoint.pt").is_file():
+        pytest.skip("the committed models are missing")
+    out, steps = tmp_path / "cal", tmp_path / "steps.npz"
+    assert main(["train", "calibrate-policy", "--models", str(models), "--tasks", "table_busy,shelf_insert",
+                 "--seeds", "11", "--episodes", "4", "--out", str(out), "--save-steps", str(steps), "--json"]) == 0
+    reports = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for kind in ("full", "ct"):
+        old, new = load_checkpoint(models / kind / "checkpoint.pt"), load_checkpoint(out / kind / "checkpoint.pt")
+        assert new.tau_e == pytest.approx(reports[kind]["tau_e"]) and new.tau_delta is not None
+        assert "task" not in new.tau_delta.per_block, "the task never changes: its block is not tested"
+        assert all(torch.equal(old.forward_state[k], new.forward_state[k]) for k in old.forward_state)
+        assert json.loads((out / kind / "metrics.json").read_text())["policy_calibration"]["episodes"] == 8
+        assert (out / kind / "eval_set.npz").is_file() == (models / kind / "eval_set.npz").is_file()
+    assert steps.is_file()
+    refit = tmp_path / "refit"
+    assert main(["train", "refit", "--models", str(out), "--data", str(steps), "--epochs", "1",
+                 "--out", str(refit)]) == 0
+    a, b = load_checkpoint(out / "full" / "checkpoint.pt"), load_checkpoint(refit / "full" / "checkpoint.pt")
+    assert any(not torch.equal(a.forward_state[k], b.forward_state[k]) for k in a.forward_state)
+    assert a.policy_state is not None and b.policy_state is not None
+    assert all(torch.equal(a.policy_state[k], b.policy_state[k]) for k in a.policy_state)
+    assert main(["train", "calibrate-policy", "--seeds", "x", "--out", str(tmp_path / "y")]) == 2
+    assert main(["train", "refit", "--data", str(tmp_path / "absent.npz"), "--out", str(tmp_path / "z")]) == 2

@@ -531,11 +531,9 @@ def _doc_of(module: str) -> str:
 
 
 def _calibrate_policy(args: argparse.Namespace) -> int:
-    import shutil
 
     from tqdm import tqdm
 
-    from physreflect_ros.core.checkpoint import save_checkpoint
     from physreflect_ros.core.controller import ExecutionConfig
     from physreflect_ros.core.errors import CoreError
     from physreflect_ros.eval.errors import EvalConfigError
@@ -582,18 +580,8 @@ def _calibrate_policy(args: argparse.Namespace) -> int:
         if isinstance(bundle.metrics.get("final"), dict):
             bundle.metrics["final"] = {**bundle.metrics["final"], "tau_delta": fit["tau_delta"].to_dict(),
                                        "tau_e": fit["tau_e"]}
-        src = checkpoint_path(args.models, kind).parent
-        dst = args.out / kind
-        dst.mkdir(parents=True, exist_ok=True)
-        if dst.resolve() != src.resolve():
-            for f in src.iterdir():
-                if f.is_file() and f.name not in ("checkpoint.pt", "train_state.pt"):
-                    shutil.copy2(f, dst / f.name)
-        save_checkpoint(dst / "checkpoint.pt", bundle)
-        mpath = dst / "metrics.json"
-        metrics = json.loads(mpath.read_text()) if mpath.is_file() else {}
-        metrics["policy_calibration"] = jsonable(rep)
-        mpath.write_text(json.dumps(metrics, indent=2, default=float))
+        dst = _write_model_dir(checkpoint_path(args.models, kind).parent, args.out / kind, bundle,
+                               "policy_calibration", rep)
         reports[kind] = rep
         h, p = rep["held_out"], rep["held_out_previous"] or {}
         print(f"{kind}: tau_E {rep['previous_tau_e']:.4g} -> {rep['tau_e']:.4g} (held-out successful candidates "
@@ -606,6 +594,26 @@ def _calibrate_policy(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(jsonable(reports)))
     return 0
+
+
+def _write_model_dir(src: Path, dst: Path, bundle: Any, key: str, block: dict[str, Any]) -> Path:
+    """dst/checkpoint.pt from the bundle, the other files of src copied, block added to metrics.json as key."""
+    import shutil
+
+    from physreflect_ros.core.checkpoint import save_checkpoint
+    from physreflect_ros.eval.records import jsonable
+
+    dst.mkdir(parents=True, exist_ok=True)
+    if dst.resolve() != src.resolve():
+        for f in src.iterdir():
+            if f.is_file() and f.name not in ("checkpoint.pt", "train_state.pt"):
+                shutil.copy2(f, dst / f.name)
+    save_checkpoint(dst / "checkpoint.pt", bundle)
+    mpath = dst / "metrics.json"
+    doc = json.loads(mpath.read_text()) if mpath.is_file() else {}
+    doc[key] = jsonable(block)
+    mpath.write_text(json.dumps(doc, indent=2, default=float))
+    return dst
 
 
 def _policy_dataset(paths: list[Path]) -> Any:
@@ -621,12 +629,9 @@ def _policy_dataset(paths: list[Path]) -> Any:
 
 
 def _refit(args: argparse.Namespace) -> int:
-    import shutil
 
-    from physreflect_ros.core.checkpoint import save_checkpoint
     from physreflect_ros.core.errors import CoreError
     from physreflect_ros.core.refit import RefitConfig, refit_backbone
-    from physreflect_ros.eval.records import jsonable
     from physreflect_ros.graph.factory import checkpoint_path, load_bundle, set_single_thread
 
     set_single_thread()
@@ -645,17 +650,7 @@ def _refit(args: argparse.Namespace) -> int:
             return 1
         metrics["data"] = [str(p) for p in args.data]
         bundle.metrics = {**dict(bundle.metrics), "refit": metrics}
-        src, dst = checkpoint_path(args.models, kind).parent, args.out / kind
-        dst.mkdir(parents=True, exist_ok=True)
-        if dst.resolve() != src.resolve():
-            for f in src.iterdir():
-                if f.is_file() and f.name not in ("checkpoint.pt", "train_state.pt"):
-                    shutil.copy2(f, dst / f.name)
-        save_checkpoint(dst / "checkpoint.pt", bundle)
-        mpath = dst / "metrics.json"
-        doc = json.loads(mpath.read_text()) if mpath.is_file() else {}
-        doc["refit"] = jsonable(metrics)
-        mpath.write_text(json.dumps(doc, indent=2, default=float))
+        dst = _write_model_dir(checkpoint_path(args.models, kind).parent, args.out / kind, bundle, "refit", metrics)
         b, a = metrics["before"], metrics["after"]
         print(f"{kind}: held-out forward MSE {b['forward_mse_normalized']:.4f} -> {a['forward_mse_normalized']:.4f}, "
               f"inverse {b['inverse_mse_normalized']:.4f} -> {a['inverse_mse_normalized']:.4f} (normalized units) -> "

@@ -344,9 +344,6 @@ def _run(args: tuple[OracleJob, StudyConfig]) -> OracleEpisode:
 
 def run_study(cfg: StudyConfig, on_episode: Callable[[OracleEpisode], None] | None = None) -> list[OracleEpisode]:
     """Every job of the study, in worker processes when workers > 1."""
-    import multiprocessing as mp
-    import os
-
     jobs = cfg.jobs()
     done: list[OracleEpisode] = []
 
@@ -362,18 +359,9 @@ def run_study(cfg: StudyConfig, on_episode: Callable[[OracleEpisode], None] | No
         for j in jobs:
             take(_run((j, cfg)))
         return done
-    from physreflect_ros.eval.runner import THREAD_VARS, _worker_init
+    from physreflect_ros.eval.runner import single_thread_pool
 
-    saved = {k: os.environ.get(k) for k in THREAD_VARS}
-    os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
-    try:
-        pool = mp.get_context("spawn").Pool(min(cfg.workers, len(jobs)), initializer=_worker_init)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    pool = single_thread_pool(min(cfg.workers, len(jobs)))
     with pool:
         for ep in pool.imap_unordered(_run, [(j, cfg) for j in jobs], chunksize=1):
             take(ep)

@@ -387,6 +387,22 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
+def single_thread_pool(workers: int) -> Any:
+    """A spawn-context pool of workers that each run torch and BLAS on one thread."""
+    ctx = mp.get_context("spawn")
+    # children read these when numpy/torch start: set before spawning, restored afterwards
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
+    os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
+    try:
+        return ctx.Pool(workers, initializer=_worker_init)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _worker_run(args: tuple[Job, dict[str, Any]]) -> dict[str, Any]:
     job, cfg_d = args
     try:
@@ -466,19 +482,7 @@ def run_eval(cfg: EvalConfig, *, progress: bool = True, log: Log | None = None) 
                 for job in todo:
                     emit(run_job(job, cfg_d))
             else:
-                ctx = mp.get_context("spawn")
-                # children read these when numpy/torch start: set before spawning, restored afterwards
-                saved = {k: os.environ.get(k) for k in THREAD_VARS}
-                os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
-                try:
-                    pool = ctx.Pool(min(cfg.workers, len(todo)), initializer=_worker_init)
-                finally:
-                    for k, v in saved.items():
-                        if v is None:
-                            os.environ.pop(k, None)
-                        else:
-                            os.environ[k] = v
-                with pool:
+                with single_thread_pool(min(cfg.workers, len(todo))) as pool:
                     for rec in pool.imap_unordered(_worker_run, [(j, cfg_d) for j in todo], chunksize=1):
                         emit(rec)
     except KeyboardInterrupt:
