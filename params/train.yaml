@@ -44,7 +44,7 @@ phase1:
   policy_fine_scale: 0.02
   # gaussian: the gripper is one more Gaussian dim of the segment. bernoulli (an open/closed event
   # per step; tried before policy_end_padding) raised base success (62.4% vs 57.6%,
-  # results/main_bernoulli) but made argmin-E_feas selection pick segments that start with a still
+  # results/main_bernoulli, models/README.md) but made argmin-E_feas selection pick segments that start with a still
   # step (-R 7.6%, full 14.2%); models/README.md, "Tried and not adopted"
   policy_gripper_head: gaussian
   # four of the five tasks end on the gripper's release, in the last recorded step: with only full
