@@ -19,6 +19,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from physreflect_ros.cli import module_doc
+
 
 def register(subparsers: Any) -> None:
     """Add the `bench` subcommand with `graph`."""
@@ -43,7 +45,7 @@ def register(subparsers: Any) -> None:
     g.set_defaults(func=run_graph_bench)
     sel = sub.add_parser(
         "selection", help="headroom of candidate selection: an outcome oracle vs base, argmin E and the rule",
-        description=selection_doc(), formatter_class=argparse.RawDescriptionHelpFormatter)
+        description=module_doc("physreflect_ros.eval.oracle"), formatter_class=argparse.RawDescriptionHelpFormatter)
     sel.add_argument("--tasks", default="all", help="comma list of tasks, or 'all' (default)")
     sel.add_argument("--seed", type=int, default=560, help="base seed of the scenes (default 560, a development seed)")
     sel.add_argument("--episodes", type=int, default=6, help="episodes per task and mode (default 6)")
@@ -110,18 +112,6 @@ def _save_labels(path: Path, ep: Any) -> None:
              energy=np.stack([st.energy for st in lab]), energy_first=np.stack([st.energy_first for st in lab]),
              score=np.stack([st.score for st in lab]), state=np.stack([st.state for st in lab]),
              candidates=np.stack([st.candidates for st in lab]))
-
-
-def selection_doc() -> str:
-    """The oracle module's docstring (imports nothing heavy)."""
-    import importlib.util
-
-    spec = importlib.util.find_spec("physreflect_ros.eval.oracle")
-    if spec is None or spec.origin is None:
-        return ""
-    import ast
-
-    return ast.get_docstring(ast.parse(Path(spec.origin).read_text(encoding="utf-8"))) or ""
 
 
 def run_selection_bench(args: argparse.Namespace) -> int:

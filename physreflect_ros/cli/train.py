@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from physreflect_ros.cli import module_doc
+
 
 def _positive_int(text: str) -> int:
     """argparse type: an integer >= 1."""
@@ -148,7 +150,8 @@ def register(subparsers: Any) -> None:
     cp = sub.add_parser(
         "calibrate-policy",
         help="fit tau_delta and tau_E to the policy they judge, from its own closed-loop episodes",
-        description=_policy_calibration_doc(), formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=module_doc("physreflect_ros.eval.policy_calibration"),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     cp.add_argument("--models", type=Path, default=Path("models"), help="folder with full/ and ct/ (default models)")
     cp.add_argument("--tasks", default="all", help="comma list of tasks, or 'all' (default)")
@@ -168,7 +171,7 @@ def register(subparsers: Any) -> None:
     rf = sub.add_parser(
         "refit",
         help="fine-tune F and G (not the policy) on the policy's own transitions (calibrate-policy --save-steps)",
-        description=_doc_of("physreflect_ros.core.refit"), formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=module_doc("physreflect_ros.core.refit"), formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     rf.add_argument("--models", type=Path, default=Path("models"), help="folder with full/ and ct/ (default models)")
     rf.add_argument("--data", required=True, nargs="+", type=Path, help="policy_steps NPZ files")
@@ -513,21 +516,6 @@ def _calibrate(args: argparse.Namespace) -> int:
           f"tau_delta global {old.global_:.4g} -> {new.global_:.4g}; steps flagged {100 * before:.1f}% -> "
           f"{100 * after:.1f}% (nominal {100 * (1 - new.quantile):.0f}%)  -> {args.out / 'checkpoint.pt'}")
     return 0
-
-
-def _policy_calibration_doc() -> str:
-    return _doc_of("physreflect_ros.eval.policy_calibration")
-
-
-def _doc_of(module: str) -> str:
-    """A module's docstring without importing it (torch stays out of `--help`)."""
-    import ast
-    import importlib.util
-
-    spec = importlib.util.find_spec(module)
-    if spec is None or spec.origin is None:
-        return ""
-    return ast.get_docstring(ast.parse(Path(spec.origin).read_text(encoding="utf-8"))) or ""
 
 
 def _calibrate_policy(args: argparse.Namespace) -> int:

@@ -134,6 +134,13 @@ def one_step_discrepancies(
     return np.asarray(next_states, dtype=np.float32) - pred.numpy()
 
 
+def average_ranks(values: np.ndarray) -> np.ndarray:
+    """1-based ranks of a 1-D array, ties sharing their average rank."""
+    _, inv, counts = np.unique(np.asarray(values), return_inverse=True, return_counts=True)
+    ends = np.cumsum(counts)
+    return (ends - counts + (counts + 1) / 2.0)[inv]
+
+
 def auroc(positive_scores: np.ndarray, negative_scores: np.ndarray) -> float:
     """P(score_pos > score_neg) + 0.5 P(tie): the Mann-Whitney AUROC (higher score = positive)."""
     pos = np.asarray(positive_scores, dtype=np.float64).reshape(-1)
@@ -144,11 +151,8 @@ def auroc(positive_scores: np.ndarray, negative_scores: np.ndarray) -> float:
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(neg))):
         msg = "auroc scores must be finite, got NaN/inf"
         raise ShapeError(msg)
-    allv = np.concatenate((pos, neg))
     # average 1-based ranks, so tied scores count one half each
-    _, inv, counts = np.unique(allv, return_inverse=True, return_counts=True)
-    ends = np.cumsum(counts)
-    ranks = (ends - counts + (counts + 1) / 2.0)[inv]
+    ranks = average_ranks(np.concatenate((pos, neg)))
     r_pos = ranks[: pos.size].sum()
     return float((r_pos - pos.size * (pos.size + 1) / 2.0) / (pos.size * neg.size))
 
@@ -180,9 +184,15 @@ def flagged_fraction(tau: TauDelta, spec: StateSpec, discrepancies: np.ndarray) 
         raise ShapeError(msg)
     if len(d) == 0:
         return float("nan")
+    return float(flagged(tau, spec, d).mean())
+
+
+def flagged(tau: TauDelta, spec: StateSpec, discrepancies: np.ndarray) -> np.ndarray:
+    """(N,) bool: which discrepancy rows (N,D) tau flags (global norm or any calibrated block)."""
+    d = np.asarray(discrepancies, dtype=np.float64)
     if tau.scale is not None:
         d = d / np.asarray(tau.scale, dtype=np.float64)
     hit = np.linalg.norm(d, axis=1) > tau.global_
     for k, v in tau.per_block.items():
         hit |= np.linalg.norm(d[:, spec.block(k)], axis=1) > v
-    return float(hit.mean())
+    return hit

@@ -248,14 +248,9 @@ def spearman(x: np.ndarray, y: np.ndarray) -> float:
     """Spearman rank correlation with average ranks (nan when either side is constant)."""
     if np.ptp(x) == 0 or np.ptp(y) == 0:
         return math.nan
-    rx, ry = _ranks(np.asarray(x, dtype=np.float64)), _ranks(np.asarray(y, dtype=np.float64))
-    return float(np.corrcoef(rx, ry)[0, 1])
+    from physreflect_ros.core.calibration import average_ranks
 
-
-def _ranks(v: np.ndarray) -> np.ndarray:
-    _, inv, counts = np.unique(v, return_inverse=True, return_counts=True)
-    ends = np.cumsum(counts)
-    return (ends - counts + (counts + 1) / 2.0)[inv]
+    return float(np.corrcoef(average_ranks(x), average_ranks(y))[0, 1])
 
 
 def energy_vs_labels(states: Sequence[LabelledState], field_name: str = "energy") -> dict[str, Any]:
@@ -321,24 +316,12 @@ class StudyConfig:
         return sorted(jobs, key=lambda j: j.mode != "oracle")
 
 
-_CTRL: dict[str, Any] = {}
-
-
-def _controller(models: str, execution: dict[str, Any]) -> Any:
-    import json
-
-    key = json.dumps([models, execution], sort_keys=True)
-    if key not in _CTRL:
-        from physreflect_ros.core.controller import ExecutionConfig
-        from physreflect_ros.graph.factory import load_controller
-
-        _CTRL[key] = load_controller(models, ExecutionConfig(variant="no_reflection", **execution))
-    return _CTRL[key]
-
-
 def _run(args: tuple[OracleJob, StudyConfig]) -> OracleEpisode:
+    from physreflect_ros.eval.runner import _controller
+
     job, cfg = args
-    return run_study_episode(job, _controller(cfg.models, cfg.execution), lookahead=cfg.lookahead,
+    return run_study_episode(job, _controller(cfg.models, "no_reflection", None, cfg.execution),
+                             lookahead=cfg.lookahead,
                              max_steps=cfg.max_steps)
 
 

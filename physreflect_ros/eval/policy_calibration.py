@@ -119,17 +119,6 @@ def fit_tau_delta(deltas_success: np.ndarray, spec: Any, quantile: float, change
     return tau
 
 
-def flags(tau: Any, spec: Any, deltas: np.ndarray) -> np.ndarray:
-    """Whether each delta row is flagged (global norm or any calibrated block)."""
-    d = np.asarray(deltas, dtype=np.float64)
-    if tau.scale is not None:
-        d = d / np.asarray(tau.scale, dtype=np.float64)
-    hit = np.linalg.norm(d, axis=1) > tau.global_
-    for k, v in tau.per_block.items():
-        hit |= np.linalg.norm(d[:, spec.block(k)], axis=1) > v
-    return hit
-
-
 def flag_report(hit: np.ndarray, episode: np.ndarray, stage_advanced: np.ndarray, episodes: Sequence[dict[str, Any]],
                 *, keep: np.ndarray, window: int = 20) -> dict[str, Any]:
     """Flagged share of the steps of successful and failed episodes among `keep` episodes, and how often a
@@ -157,7 +146,7 @@ def flag_report(hit: np.ndarray, episode: np.ndarray, stage_advanced: np.ndarray
 def fit_thresholds(data: PolicySteps, bundle: Any, *, quantile: float = 0.95, tau_e_quantile: float = 0.95,
                    window: int = 20) -> dict[str, Any]:
     """New tau_delta and tau_E for a checkpoint from the policy's steps, with the held-out flag report."""
-    from physreflect_ros.core.calibration import one_step_discrepancies
+    from physreflect_ros.core.calibration import flagged, one_step_discrepancies
 
     arr = data.arrays()
     spec = bundle.state_spec
@@ -180,9 +169,9 @@ def fit_thresholds(data: PolicySteps, bundle: Any, *, quantile: float = 0.95, ta
     report = {
         "tau_delta": tau.to_dict(), "tau_e": tau_e, "tau_e_quantile": tau_e_quantile,
         "steps": len(ep), "episodes": len(data.episodes), "calibration_steps": int(fit_rows.sum()),
-        "held_out": flag_report(flags(tau, spec, deltas), ep, arr["stage_advanced"], data.episodes, keep=~calib_ep,
+        "held_out": flag_report(flagged(tau, spec, deltas), ep, arr["stage_advanced"], data.episodes, keep=~calib_ep,
                                 window=window),
-        "held_out_previous": (flag_report(flags(old, spec, deltas), ep, arr["stage_advanced"], data.episodes,
+        "held_out_previous": (flag_report(flagged(old, spec, deltas), ep, arr["stage_advanced"], data.episodes,
                                           keep=~calib_ep, window=window) if old is not None else None),
         "candidates_accepted_held_out_successful": float((energies[~calib_ep & succ] <= tau_e).mean())
         if np.any(~calib_ep & succ) else math.nan,

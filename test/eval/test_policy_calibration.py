@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from physreflect_ros.core.calibration import flagged as flags
 from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.eval.policy_calibration import (
     EXCLUDED_SCALE,
@@ -14,7 +15,6 @@ from physreflect_ros.eval.policy_calibration import (
     fit_tau_delta,
     fit_thresholds,
     flag_report,
-    flags,
     policy_scale,
 )
 
