@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from physreflect_ros.cli import module_doc
+from physreflect_ros.cli.levels import LEVEL_NAMES
 
 
 def register(subparsers: Any) -> None:
@@ -53,6 +54,8 @@ def register(subparsers: Any) -> None:
                      help="comma list of base, oracle, argmin, rule (default all)")
     sel.add_argument("--lookahead", type=int, default=8, help="policy steps after each candidate (default 8)")
     sel.add_argument("--max-steps", type=int, default=0, help="step cap per episode (0 = the task's own)")
+    sel.add_argument("--disturb", choices=LEVEL_NAMES, default="none",
+                     help="disturbance level (pushes etc. are drawn from (scene seed, step), so every copy sees them)")
     sel.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     sel.add_argument("--models", type=Path, default=Path("models"), help="checkpoint folder")
     sel.add_argument("--params", type=Path, action="append", default=[], metavar="FILE",
@@ -134,7 +137,7 @@ def run_selection_bench(args: argparse.Namespace) -> int:
         modes = parse_names(args.modes, MODES, "mode")
         execution, _ = execution_params(args.params)
         cfg = StudyConfig(tasks, args.seed, args.episodes, modes, args.lookahead, args.max_steps, args.workers,
-                          str(args.models), execution)
+                          str(args.models), execution, args.disturb)
     except (ConfigError, EvalConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -164,6 +167,7 @@ def run_selection_bench(args: argparse.Namespace) -> int:
     summary = summarize(episodes, tasks, modes)
     summary["config"] = {"tasks": list(tasks), "seed": cfg.seed, "episodes": cfg.episodes, "modes": list(modes),
                          "lookahead": cfg.lookahead, "max_steps": cfg.max_steps, "models": cfg.models,
+                         "disturb": cfg.disturb,
                          "execution": execution, "wall_s": round(time.perf_counter() - t0, 1)}
     if out is not None:
         (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2) + "\n")

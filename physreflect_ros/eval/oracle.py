@@ -297,6 +297,7 @@ class StudyConfig:
     workers: int = 1
     models: str = "models"
     execution: dict[str, Any] = field(default_factory=dict)
+    disturb: str = "none"
 
     def __post_init__(self) -> None:
         from physreflect_ros.core.errors import ConfigError
@@ -321,8 +322,8 @@ def _run(args: tuple[OracleJob, StudyConfig]) -> OracleEpisode:
 
     job, cfg = args
     return run_study_episode(job, _controller(cfg.models, "no_reflection", None, cfg.execution),
-                             lookahead=cfg.lookahead,
-                             max_steps=cfg.max_steps)
+                             lookahead=cfg.lookahead, max_steps=cfg.max_steps,
+                             disturbances=None if cfg.disturb == "none" else cfg.disturb)
 
 
 def run_study(cfg: StudyConfig, on_episode: Callable[[OracleEpisode], None] | None = None) -> list[OracleEpisode]:
