@@ -28,6 +28,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "monitor",
     "bag",
     "bench",
+    "reproduce",
     "info",
 )
 
