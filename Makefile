@@ -3,12 +3,13 @@ SHELL := /bin/bash
 .DEFAULT_GOAL := help
 VENV := .venv
 
-.PHONY: help setup demo test lint typecheck unit clean
+.PHONY: help setup demo test lint typecheck unit readme clean
 
 help:
 	@echo "make demo   - set up and run the main job on the simulated arm"
 	@echo "make test   - set up and run lint, type check and the whole test suite"
 	@echo "make setup  - only set up (.venv, pinned packages, msg_defs build, editable install)"
+	@echo "make readme - regenerate README.md's results table and status figures from the committed reports"
 
 setup:
 	@bash scripts/setup.sh
@@ -24,6 +25,10 @@ lint: setup
 
 typecheck: setup
 	@source scripts/env.sh && $(VENV)/bin/mypy
+
+# standard library only: needs no setup
+readme:
+	@python3 scripts/readme_tables.py
 
 clean:
 	rm -rf build .pytest_cache .mypy_cache .ruff_cache
