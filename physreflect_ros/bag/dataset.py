@@ -26,9 +26,9 @@ import numpy as np
 
 from physreflect_ros.bag.errors import BagError
 from physreflect_ros.bag.reader import ReadReport, iter_messages
+from physreflect_ros.core.dataset import TransitionDataset, concat
 from physreflect_ros.core.errors import DatasetError
 from physreflect_ros.core.state_spec import StateSpec
-from physreflect_ros.core.training import TransitionDataset, concat
 from physreflect_ros.graph.records import TRANSITION_TOPIC, TRANSITION_TYPE
 
 

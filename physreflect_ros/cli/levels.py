@@ -1,6 +1,9 @@
 """Disturbance level names for argument parsers, without importing the simulator (MuJoCo) at parse time.
 
-Must equal tuple(physreflect_ros.sim.disturbances.LEVELS) (test/sim/test_env.py checks it).
+Defined in physreflect_ros/levels.py (eval.records reads them too, and eval may not import cli);
+must equal tuple(physreflect_ros.sim.disturbances.LEVELS) (test/sim/test_env.py checks it).
 """
 
-LEVEL_NAMES: tuple[str, ...] = ("none", "mild", "strong", "mild_noise", "strong_noise", "push")
+from physreflect_ros.levels import LEVEL_NAMES
+
+__all__ = ["LEVEL_NAMES"]

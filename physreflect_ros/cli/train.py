@@ -258,7 +258,7 @@ def _phase1(args: argparse.Namespace) -> int:
         hq_bags = [p for p in (args.hq or []) if not str(p).endswith(".npz")]
         if hq_bags and len(hq_bags) == len(args.hq) and not args.no_eval_set:
             from physreflect_ros.core import evaluation as evalset
-            from physreflect_ros.sim.infeasible import build_eval_set
+            from physreflect_ros.eval.labelled_sets import build_eval_set
 
             es = build_eval_set(hq_bags, spec, cfg, progress=not args.no_progress)
             es.save(args.out / "eval_set.npz")
@@ -367,7 +367,7 @@ def _candidate_set(args: argparse.Namespace) -> int:
     from physreflect_ros.core.checkpoint import load_checkpoint
     from physreflect_ros.core.errors import CoreError
     from physreflect_ros.core.training import Phase1Config
-    from physreflect_ros.sim.infeasible import build_candidate_set
+    from physreflect_ros.eval.labelled_sets import build_candidate_set
 
     torch.set_num_threads(1)
     try:
@@ -606,7 +606,7 @@ def _write_model_dir(src: Path, dst: Path, bundle: Any, key: str, block: dict[st
 
 def _policy_dataset(paths: list[Path]) -> Any:
     """TransitionDataset of policy_steps NPZ files (applied actions; episodes numbered apart per file)."""
-    from physreflect_ros.core.training import TransitionDataset, concat
+    from physreflect_ros.core.dataset import TransitionDataset, concat
 
     parts = []
     for i, p in enumerate(paths):

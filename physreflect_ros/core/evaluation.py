@@ -11,8 +11,9 @@ import numpy as np
 import torch
 
 from physreflect_ros.core.calibration import auroc
+from physreflect_ros.core.dataset import TransitionDataset
 from physreflect_ros.core.errors import ShapeError
-from physreflect_ros.core.training import TransitionDataset, feasibility_losses
+from physreflect_ros.core.models import feasibility_losses
 
 
 def evaluate_backbone(

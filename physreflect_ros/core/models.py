@@ -1,13 +1,15 @@
 """Bidirectional consistency models (paper eq. 1): forward F_theta(s,a)->s' and inverse G_psi(s,s')->a.
 
 Both work in normalized units internally and expose raw-unit interfaces; the normalizers are
-registered buffers so they travel with the state_dict and with checkpoints.
+registered buffers so they travel with the state_dict and with checkpoints. feasibility_losses gives
+their training terms (L_dyn, L_inv, L_cyc), which Phase I, the evaluation and the refit share.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -15,6 +17,7 @@ from torch import nn
 
 from physreflect_ros.core.errors import ConfigError, ShapeError
 from physreflect_ros.core.normalization import NormStats
+from physreflect_ros.mlp import MLP
 
 
 @dataclass
@@ -48,27 +51,6 @@ class ModelConfig:
     def from_dict(cls, data: Mapping[str, object]) -> ModelConfig:
         """Inverse of to_dict."""
         return cls(**dict(data))  # type: ignore[arg-type]
-
-
-class MLP(nn.Module):
-    """Linear -> [LayerNorm] -> SiLU blocks followed by a linear output layer."""
-
-    def __init__(self, in_dim: int, hidden: Sequence[int], out_dim: int, *, layer_norm: bool = True) -> None:
-        super().__init__()
-        layers: list[nn.Module] = []
-        prev = in_dim
-        for h in hidden:
-            layers.append(nn.Linear(prev, h))
-            if layer_norm:
-                layers.append(nn.LayerNorm(h))
-            layers.append(nn.SiLU())
-            prev = h
-        layers.append(nn.Linear(prev, out_dim))
-        self.net = nn.Sequential(*layers)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Apply the network."""
-        return self.net(x)
 
 
 def _norm_arrays(stats: NormStats) -> tuple[tuple[str, np.ndarray], ...]:
@@ -173,3 +155,14 @@ class InverseModel(NormalizedModule):
     def normalize_action(self, a: torch.Tensor) -> torch.Tensor:
         """Raw action -> normalized units (those of the energy)."""
         return (a - self.a_mean) / self.a_std
+
+
+def feasibility_losses(
+    forward_model: Any, inverse_model: Any, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(L_dyn, L_inv, L_cyc) in normalized units for a batch of transitions."""
+    l_dyn = (forward_model.normalized_delta(s, a) - forward_model.target_delta(s, s_next)).square().mean()
+    a_n = inverse_model.normalize_action(a)
+    l_inv = (inverse_model.normalized_action(s, s_next) - a_n).square().mean()
+    l_cyc = (inverse_model.normalized_action(s, forward_model(s, a)) - a_n).square().mean()
+    return l_dyn, l_inv, l_cyc

@@ -42,7 +42,7 @@ class RefitConfig:
 
 
 def _errors(fwd: Any, inv: Any, data: Any) -> dict[str, float]:
-    from physreflect_ros.core.training import feasibility_losses
+    from physreflect_ros.core.models import feasibility_losses
 
     with torch.inference_mode():
         s, a, sn = (torch.from_numpy(x) for x in (data.states, data.actions, data.next_states))
@@ -77,7 +77,7 @@ def refit_backbone(bundle: Any, data: Any, config: RefitConfig | None = None, *,
     optim = torch.optim.Adam(params, lr=cfg.lr)
     rollout_cyc = lam_cyc > 0 and horizon > 1
     cyc_starts = train.segment_starts(horizon) if rollout_cyc else np.zeros(0, dtype=np.int64)
-    from physreflect_ros.core.training import feasibility_losses
+    from physreflect_ros.core.models import feasibility_losses
 
     history = []
     for epoch in range(cfg.epochs):

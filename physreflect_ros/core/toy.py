@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from physreflect_ros.core.dataset import TransitionDataset
 from physreflect_ros.core.errors import ConfigError
 from physreflect_ros.core.state_spec import StateSpec
-from physreflect_ros.core.training import TransitionDataset
 
 TOY_INSTRUCTIONS: dict[str, tuple[float, float, float]] = {
     "move left": (0.0, -1.0, 0.0),

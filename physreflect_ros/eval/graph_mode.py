@@ -5,8 +5,10 @@ graph.launcher.Launcher, graph.specs.graph_specs and nodes.episode_client.Episod
 per-step fields of each record come from the Transition messages the reflector publishes, so the
 records have the same fields as in-process ones; decision latency is not observable from outside
 the graph, so `decision_ms` is null and `step_period_ms` (time between consecutive Transitions as
-received here) stands in. The expert row has no graph: it runs in-process.
+received here) stands in. The expert row has no graph: runner.run_eval runs it in-process.
 
+runner.run_eval calls this module, so it takes its records' pieces from eval.records and reads the
+config through LaunchConfig (what a launch needs of runner.EvalConfig) instead of importing runner.
 rclpy is imported inside the functions: the eval package stays importable without ROS.
 """
 
@@ -16,29 +18,44 @@ import time
 from collections.abc import Callable, Sequence
 from itertools import groupby, pairwise
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from physreflect_ros.eval.errors import EvalError
-from physreflect_ros.eval.records import EXPERT, Job
-from physreflect_ros.eval.runner import EvalConfig, StepCollector, build_record, run_job
+from physreflect_ros.eval.records import EXPERT, Job, StepCollector, build_record
 from physreflect_ros.eval.stats import describe
 
 GRAPH_READY_TIMEOUT_S = 180.0  # torch + MuJoCo imports in six processes on a loaded 2-core machine
 SETTLE_S = 1.0  # discovery between the node processes completes a little after we see them
 
 
-def run_graph_jobs(jobs: Sequence[Job], cfg: EvalConfig, emit: Callable[[dict[str, Any]], None],
+class LaunchConfig(Protocol):
+    """What a graph launch reads of runner.EvalConfig."""
+
+    out: Path
+    models: Path
+    disturb: str
+    max_steps: int
+    episode_timeout_s: float
+    domain_id: int | None
+    reflector: Path | None
+    params_files: tuple[Path, ...]
+
+    def to_dict(self) -> dict[str, Any]: ...
+
+
+def run_graph_jobs(jobs: Sequence[Job], cfg: LaunchConfig, emit: Callable[[dict[str, Any]], None],
                    log: Callable[[str], None]) -> None:
-    """Run every job (graph launches for policy jobs, in-process for the expert) and emit its record."""
-    cfg_d = cfg.to_dict()
-    for job in (j for j in jobs if j.variant == EXPERT):
-        emit(run_job(job, cfg_d))
-    policy = sorted((j for j in jobs if j.variant != EXPERT), key=lambda j: (j.task, j.variant, j.seed, j.episode))
+    """Run every policy job through graph launches, one per (task, variant), and emit its record."""
+    expert = [j.key for j in jobs if j.variant == EXPERT]
+    if expert:
+        msg = f"the expert row has no graph (runner.run_eval runs it in-process), got {expert[:3]}"
+        raise EvalError(msg)
+    policy = sorted(jobs, key=lambda j: (j.task, j.variant, j.seed, j.episode))
     for (task, variant), group in groupby(policy, key=lambda j: (j.task, j.variant)):
         _run_launch(task, variant, list(group), cfg, emit=emit, log=log)
 
 
-def _run_launch(task: str, variant: str, jobs: list[Job], cfg: EvalConfig, *,
+def _run_launch(task: str, variant: str, jobs: list[Job], cfg: LaunchConfig, *,
                 emit: Callable[[dict[str, Any]], None], log: Callable[[str], None]) -> None:
     import rclpy
     from physreflect_msgs.msg import Transition

@@ -30,18 +30,17 @@ from physreflect_ros.eval.records import (
     EPISODES_FILE,
     EXPERT,
     RECORD_VERSION,
-    STEP_FIELDS,
     TASKS,
     VARIANTS,
     EpisodeLog,
     Job,
+    StepCollector,
+    build_record,
     make_jobs,
     missing,
     read_episodes,
     record_key,
-    round_sig,
 )
-from physreflect_ros.eval.stats import describe
 
 CONFIG_FILE = "config.json"
 SESSIONS_FILE = "sessions.jsonl"
@@ -272,69 +271,6 @@ def git_revision(root: Path | None = None) -> dict[str, Any]:
 # one episode -> one record
 
 
-class StepCollector:
-    """run_episode's sink: keeps the per-step fields of every Transition record (no arrays)."""
-
-    def __init__(self) -> None:
-        self.steps: dict[str, list[Any]] = {k: [] for k in STEP_FIELDS}
-        self.tau_e = float("nan")
-        self.tau_delta = float("nan")
-
-    def __call__(self, _topic: str, _typename: str, rec: Mapping[str, Any], _stamp: int) -> None:
-        """Take one Transition record."""
-        self.add(rec)
-
-    def add(self, rec: Mapping[str, Any]) -> None:
-        """Append one step (an in-process Transition record or the same fields of a Transition message)."""
-        s = self.steps
-        s["energy"].append(round_sig(float(rec["energy"])))
-        s["delta_norm"].append(round_sig(float(rec["delta_norm"])))
-        s["feasible"].append(int(bool(rec["feasible"])))
-        s["discrepancy"].append(int(bool(rec["discrepancy"])))
-        s["stage_advanced"].append(int(bool(rec["stage_advanced"])))
-        s["clamped"].append(int(bool(rec["clamped"])))
-        s["attempts"].append(int(rec["attempts"]))
-        s["reflection"].append(int(bool(rec["reflection_triggered"])))
-        self.tau_e, self.tau_delta = float(rec["tau_e"]), float(rec["tau_delta"])
-
-
-def build_record(job: Job, cfg_d: Mapping[str, Any], *, success: bool, failed: bool, steps: int,
-                 stage_names: Sequence[str], stages_done: Sequence[bool], resamples: int, reflections: int,
-                 collector: StepCollector, wall_s: float, decision_ms: Sequence[float] | None,
-                 instruction: str, disturbances: Sequence[str], mode: str,
-                 extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The episodes.jsonl record of one finished episode (the same fields in both modes)."""
-    st = collector.steps
-    scored = sum(1 for e in st["energy"] if e is not None)
-    above = sum(1 for e, f in zip(st["energy"], st["feasible"], strict=True) if e is not None and not f)
-    # the selector flags a step infeasible only when it selects by energy (relax/hold/policy fallback); without
-    # selection every executed segment is "accepted", whatever its energy: above_tau_e_steps counts both alike
-    selects = False
-    if job.variant != EXPERT:
-        from physreflect_ros.core.selection import variant_config
-
-        selects = variant_config(job.variant).feasibility_selection
-    rec: dict[str, Any] = {
-        "task": job.task, "variant": job.variant, "seed": job.seed, "episode": job.episode,
-        "sim_seed": job.sim_seed, "source": job.source, "mode": mode, "disturb": cfg_d["disturb"],
-        "max_steps": cfg_d["max_steps"], "success": bool(success), "failed": bool(failed), "steps": int(steps),
-        "stage_names": list(stage_names), "stages_done": [bool(x) for x in stages_done],
-        "resamples": int(resamples), "reflections": int(reflections),
-        "discrepancies": int(sum(st["discrepancy"])),
-        "infeasible_steps": above if selects else 0,
-        "scored_steps": scored, "above_tau_e_steps": above, "clamped_steps": int(sum(st["clamped"])),
-        "tau_e": round_sig(collector.tau_e), "tau_delta": round_sig(collector.tau_delta),
-        "instruction": instruction, "disturbances": list(disturbances),
-        "wall_s": round(float(wall_s), 4),
-        "decision_ms": describe(decision_ms) if decision_ms is not None else None,
-        "per_step": st, "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "pid": os.getpid(),
-        "record_version": RECORD_VERSION,
-    }
-    if extra:
-        rec.update(extra)
-    return rec
-
-
 _CONTROLLERS: dict[tuple[str, str, str, str], Any] = {}
 
 
@@ -477,7 +413,10 @@ def run_eval(cfg: EvalConfig, *, progress: bool = True, log: Log | None = None) 
             if cfg.mode == "graph":
                 from physreflect_ros.eval.graph_mode import run_graph_jobs
 
-                run_graph_jobs(todo, cfg, emit, say)
+                # the expert row has no graph: in-process, before the launches
+                for job in (j for j in todo if j.variant == EXPERT):
+                    emit(run_job(job, cfg_d))
+                run_graph_jobs([j for j in todo if j.variant != EXPERT], cfg, emit, say)
             elif cfg.workers == 1 or len(todo) <= 1:
                 for job in todo:
                     emit(run_job(job, cfg_d))

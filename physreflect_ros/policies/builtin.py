@@ -36,15 +36,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import torch
 import torch.nn.functional as tF
 from torch import nn
 
-from physreflect_ros.core.models import MLP
-from physreflect_ros.core.normalization import NormStats
+from physreflect_ros.mlp import MLP
 from physreflect_ros.policies.base import check_sample_args, check_state
 from physreflect_ros.policies.errors import PolicyConfigError, PolicyInputError
 from physreflect_ros.policies.text import HashedTextEncoder
@@ -54,6 +53,31 @@ SegmentDynamics = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 GRIPPER_HEADS = ("bernoulli", "gaussian")
+
+
+class NormalizationStats(Protocol):
+    """What the policy reads of the training data's normalization (core.normalization.NormStats).
+
+    A protocol rather than an import: the method (core) imports the policies, so they may not import it.
+    """
+
+    @property
+    def state_dim(self) -> int: ...
+
+    @property
+    def action_dim(self) -> int: ...
+
+    @property
+    def state_mean(self) -> np.ndarray: ...
+
+    @property
+    def state_std(self) -> np.ndarray: ...
+
+    @property
+    def action_mean(self) -> np.ndarray: ...
+
+    @property
+    def action_std(self) -> np.ndarray: ...
 
 
 @dataclass
@@ -168,7 +192,7 @@ class BuiltinPolicy(nn.Module):
     def __init__(
         self,
         config: PolicyConfig,
-        stats: NormStats | None = None,
+        stats: NormalizationStats | None = None,
         *,
         dynamics: SegmentDynamics | None = None,
     ) -> None:
@@ -222,7 +246,7 @@ class BuiltinPolicy(nn.Module):
         """The policy is memoryless between calls; this only drops the instruction feature cache."""
         self.encoder._cache.clear()
 
-    def set_normalization(self, stats: NormStats) -> None:
+    def set_normalization(self, stats: NormalizationStats) -> None:
         """Copy state/action normalization (from the training data) into the buffers."""
         if stats.state_dim != self.config.state_dim or stats.action_dim != self.config.action_dim:
             msg = (

@@ -16,7 +16,6 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.sim import disturbances as dist
 from physreflect_ros.sim.errors import ActionError, ConfigError, StateError
 from physreflect_ros.sim.perception import HISTORY_LEN, STATE_SPEC, Obs, perceive
@@ -31,6 +30,7 @@ from physreflect_ros.sim.physics import (
 )
 from physreflect_ros.sim.tasks import TASKS
 from physreflect_ros.sim.tasks.base import ExpertNoise, Task
+from physreflect_ros.state_spec import StateSpec
 
 STATE_VERSION = 1.0
 _HEADER = 5  # version, episode seed, step, completed stages, gripper command

@@ -1,7 +1,9 @@
 """Frozen perception front-end P: observation history + instruction -> abstract state s_t (float32).
 
-The layout is identical for all five tasks (STATE_SPEC, 49 dims), so one forward/inverse model can
-serve every task; unused object slots are zeros with presence flag 0. Fields (base frame, SI units):
+The layout is identical for all five tasks (STATE_SPEC, 49 dims; it is defined with TASK_NAMES and
+MAX_STAGES in physreflect_ros/state_spec.py, on the floor below every folder, and re-exported here),
+so one forward/inverse model can serve every task; unused object slots are zeros with presence flag 0.
+Fields (base frame, SI units):
   ee_pos       tcp position x, y, z (m)
   ee_rot6      first two columns of the tcp rotation matrix (unitless, continuous, no wrap-around)
   ee_vel       tcp velocity from the last two observations (m/s)
@@ -23,10 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.sim.errors import SimError
+from physreflect_ros.state_spec import MAX_STAGES, STATE_SPEC, TASK_NAMES
 
-TASK_NAMES = ("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")
 # instruction keywords -> task, checked in this order (every template of a task contains its keyword)
 TASK_KEYWORDS = (
     ("drawer", "drawer_cycle"),
@@ -35,49 +36,7 @@ TASK_KEYWORDS = (
     ("assemble", "part_assembly"),
     ("container", "table_busy"),
 )
-MAX_STAGES = 6
 HISTORY_LEN = 4  # observations P keeps (velocity needs two); the env and perception_state both use it
-
-
-def _names() -> tuple[tuple[str, ...], dict[str, tuple[int, int]]]:
-    blocks: list[tuple[str, list[str]]] = [
-        ("ee_pos", ["ee_pos.x", "ee_pos.y", "ee_pos.z"]),
-        ("ee_rot6", [f"ee_rot6.{i}" for i in range(6)]),
-        ("ee_vel", ["ee_vel.x", "ee_vel.y", "ee_vel.z"]),
-        ("gripper", ["gripper.opening", "gripper.command"]),
-    ]
-    for k in range(2):
-        blocks.append(
-            (
-                f"obj{k}",
-                [
-                    f"obj{k}.rel_ee.x",
-                    f"obj{k}.rel_ee.y",
-                    f"obj{k}.rel_ee.z",
-                    f"obj{k}.rel_goal.x",
-                    f"obj{k}.rel_goal.y",
-                    f"obj{k}.rel_goal.z",
-                    f"obj{k}.present",
-                ],
-            )
-        )
-    blocks += [
-        ("articulation", ["articulation.value", "articulation.present"]),
-        ("wrench", ["force.x", "force.y", "force.z", "torque.x", "torque.y", "torque.z"]),
-        ("stage", ["stage.progress"] + [f"stage.onehot{i}" for i in range(MAX_STAGES)]),
-        ("task", [f"task.{t}" for t in TASK_NAMES]),
-        ("grasp", ["grasp.flag"]),
-    ]
-    names: list[str] = []
-    spans: dict[str, tuple[int, int]] = {}
-    for bname, fields in blocks:
-        spans[bname] = (len(names), len(names) + len(fields))
-        names += fields
-    return tuple(names), spans
-
-
-_N, _B = _names()
-STATE_SPEC = StateSpec(_N, _B)
 
 
 @dataclass(frozen=True)

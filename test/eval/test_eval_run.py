@@ -9,6 +9,7 @@ import csv
 import json
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -211,6 +212,40 @@ def test_bad_arguments_exit_2_with_a_clear_message(tmp_path: Path, capsys: pytes
 def test_graph_mode_needs_one_worker(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main([*_argv(tmp_path / "g"), "--graph", "--workers", "2"]) == 2
     assert "--workers must be 1" in capsys.readouterr().err
+
+
+def test_graph_mode_runs_the_expert_in_process_first_and_launches_only_policy_jobs(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from physreflect_ros.eval import graph_mode, runner
+    from physreflect_ros.eval.errors import EvalError
+    from physreflect_ros.eval.records import EXPERT, Job
+
+    if not (MODELS / "full" / "checkpoint.pt").is_file():
+        pytest.skip("the committed models/full checkpoint is missing")
+    calls: list[tuple[str, list[str]]] = []
+
+    def fake_record(job: Job) -> dict:
+        return {"task": job.task, "variant": job.variant, "seed": job.seed, "episode": job.episode}
+
+    def fake_run_job(job: Job, _cfg_d: dict) -> dict:
+        calls.append(("in_process", [job.variant]))
+        return fake_record(job)
+
+    def fake_graph(jobs: list[Job], _cfg: object, emit: Callable[[dict], None], _log: object) -> None:
+        calls.append(("graph", [j.variant for j in jobs]))
+        for j in jobs:
+            emit(fake_record(j))
+
+    real_graph = graph_mode.run_graph_jobs
+    monkeypatch.setattr(runner, "run_job", fake_run_job)
+    monkeypatch.setattr(graph_mode, "run_graph_jobs", fake_graph)
+    cfg = runner.EvalConfig(tasks=("drawer_cycle",), variants=("base", "full"), episodes=2, out=tmp_path / "g",
+                            models=MODELS, mode="graph")
+    out = runner.run_eval(cfg, progress=False)
+    assert calls == [("in_process", [EXPERT]), ("in_process", [EXPERT]), ("graph", ["base", "full", "base", "full"])]
+    assert out.n_run == 6 and len(out.records) == 6
+    with pytest.raises(EvalError, match="expert row has no graph"):
+        real_graph([Job("drawer_cycle", EXPERT, 1000, 0)], cfg, lambda r: None, print)
 
 
 def test_json_summary(tiny_eval: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

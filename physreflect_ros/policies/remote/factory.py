@@ -14,7 +14,6 @@ from typing import Any
 
 import numpy as np
 
-from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.policies.base import ACTION_DIM, PolicyBackend
 from physreflect_ros.policies.errors import PolicyConfigError
 from physreflect_ros.policies.perturbed import PerturbationConfig, PerturbedPolicy
@@ -26,6 +25,7 @@ from physreflect_ros.policies.remote.http import ClientConfig, HttpJsonClient
 from physreflect_ros.policies.remote.openvla import OpenVLAPolicy
 from physreflect_ros.policies.remote.openvla_oft import OpenVLAOFTPolicy
 from physreflect_ros.policies.remote.server import ServerPolicy
+from physreflect_ros.state_spec import STATE_SPEC, StateSpec
 
 
 class RemotePolicy:
@@ -88,11 +88,7 @@ class RemotePolicy:
 
 
 def _spec(spec: StateSpec | None) -> StateSpec:
-    if spec is not None:
-        return spec
-    from physreflect_ros.sim.perception import STATE_SPEC
-
-    return STATE_SPEC
+    return spec if spec is not None else STATE_SPEC
 
 
 def make_backend(name: str, params: Mapping[str, Any], *, spec: StateSpec | None = None) -> RemotePolicy | None:

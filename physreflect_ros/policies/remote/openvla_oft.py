@@ -11,7 +11,7 @@ The chunk becomes the nominal segment of H actions: truncated when longer, exten
 `segment_fill` ("repeat" holds the last action) when shorter. It is decoded greedily (L1 head),
 so PerturbedPolicy draws the K candidates around it, and a resample at the same step reuses it.
 
-Proprio: `proprio_blocks` names state blocks (core/state_spec.py, sim/perception.py) joined in
+Proprio: `proprio_blocks` names state blocks (physreflect_ros/state_spec.py) joined in
 order, plus "ee_axisangle", the tcp orientation as an axis-angle vector derived from ee_rot6. The
 default "ee_pos,ee_axisangle,gripper" gives LIBERO's 8-D layout (eef position, axis-angle,
 2 gripper values; ours are opening in m and command in [0,1], not two finger positions, so a
@@ -27,12 +27,12 @@ from typing import Any
 
 import numpy as np
 
-from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.policies.errors import PolicyConfigError, PolicyInputError
 from physreflect_ros.policies.remote.actions import as_chunk
 from physreflect_ros.policies.remote.config import WRIST_SOURCES
 from physreflect_ros.policies.remote.openvla import unwrap_reply
 from physreflect_ros.policies.remote.server import ServerPolicy
+from physreflect_ros.state_spec import StateSpec
 
 DERIVED_BLOCKS = {"ee_axisangle": 3}
 

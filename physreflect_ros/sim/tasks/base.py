@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from physreflect_ros.sim.physics import MAX_DPOS, R_DOWN, Physics, rotvec_from_mat, rpy_to_mat
-
-if TYPE_CHECKING:
-    from physreflect_ros.sim.env import Env
 
 COLORS: dict[str, tuple[float, float, float]] = {
     "red": (0.85, 0.15, 0.12),
@@ -24,6 +21,16 @@ COLORS: dict[str, tuple[float, float, float]] = {
 
 Vec = np.ndarray
 Action = np.ndarray
+
+
+class TaskEnv(Protocol):
+    """What a task's scripts read of the env they run in (sim.env.Env): its physics.
+
+    A protocol rather than an import of sim.env, which imports the tasks.
+    """
+
+    @property
+    def physics(self) -> Physics: ...
 
 
 def rgba(name: str, alpha: float = 1.0) -> str:
@@ -158,11 +165,11 @@ class Task:
         return {}
 
     # ---- expert -----------------------------------------------------------------------------
-    def script(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+    def script(self, env: TaskEnv, noise: ExpertNoise) -> Iterator[Action]:
         """Scripted expert using privileged state; yields one action per control step."""
         raise NotImplementedError
 
-    def replan_phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action] | None:
+    def replan_phase(self, env: TaskEnv, noise: ExpertNoise) -> Iterator[Action] | None:
         """The expert's next phase chosen from the current state alone, or None if the task has none.
 
         script() is closed-loop only within a phase: after a drop it carries on carrying an empty
@@ -273,7 +280,7 @@ FUNNEL_WIDTH = 0.02  # m: at FUNNEL_START + FUNNEL_WIDTH lateral error it does n
 
 
 def move_action(
-    env: Env, target: Vec, grip: float, *, yaw: float = 0.0, speed: float = 0.035, noise: ExpertNoise | None = None
+    env: TaskEnv, target: Vec, grip: float, *, yaw: float = 0.0, speed: float = 0.035, noise: ExpertNoise | None = None
 ) -> Action:
     """Action stepping the tcp toward target (m) with top-down orientation at yaw (rad)."""
     p = env.physics.tcp_pos()
@@ -296,7 +303,7 @@ def move_action(
 
 
 def goto(
-    env: Env,
+    env: TaskEnv,
     target: Vec | Callable[[], Vec],
     grip: float,
     *,
@@ -315,7 +322,7 @@ def goto(
 
 
 def set_down(
-    env: Env,
+    env: TaskEnv,
     obj_pos: Callable[[], Vec],
     half_z: float,
     spot: Callable[[], Vec],
@@ -352,7 +359,7 @@ def guarded(actions: Iterator[Action], ok: Callable[[], bool]) -> Iterator[Actio
 
 
 def pick(
-    env: Env,
+    env: TaskEnv,
     obj_pos: Callable[[], Vec],
     above: float,
     dz: float,
@@ -369,7 +376,7 @@ def pick(
 
 
 def hold(
-    env: Env, grip: float, n: int, *, target: Vec | None = None, yaw: float = 0.0, noise: ExpertNoise | None = None
+    env: TaskEnv, grip: float, n: int, *, target: Vec | None = None, yaw: float = 0.0, noise: ExpertNoise | None = None
 ) -> Iterator[Action]:
     """Yield n actions holding the tcp (at target if given) while commanding the gripper."""
     for _ in range(n):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -13,6 +12,7 @@ from physreflect_ros.sim.tasks.base import (
     Action,
     ExpertNoise,
     Task,
+    TaskEnv,
     box,
     fmt,
     free_box,
@@ -23,9 +23,6 @@ from physreflect_ros.sim.tasks.base import (
     pick,
     set_down,
 )
-
-if TYPE_CHECKING:
-    from physreflect_ros.sim.env import Env
 
 TRAVEL = 0.17  # m, slide range of the drawer
 OPEN_ENOUGH = 0.12  # m opening that counts as open (object fits through)
@@ -162,7 +159,7 @@ class DrawerCycle(Task):
         }
 
     def _stroke(
-        self, env: Env, noise: ExpertNoise, target: np.ndarray, n_pinch: int, rise: np.ndarray
+        self, env: TaskEnv, noise: ExpertNoise, target: np.ndarray, n_pinch: int, rise: np.ndarray
     ) -> Iterator[Action]:
         # grasp the handle from above, slide the drawer to target, let go and back off by rise
         up = np.array([0, 0, 0.08])
@@ -173,18 +170,19 @@ class DrawerCycle(Task):
         yield from hold(env, 0.0, 3, noise=noise)
         yield from goto(env, env.physics.tcp_pos() + rise, 0.0, tol=0.01, noise=noise)
 
-    def _open(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+    def _open(self, env: TaskEnv, noise: ExpertNoise) -> Iterator[Action]:
         pulled = self.front + HANDLE_LOCAL - np.array([TRAVEL - 0.005, 0, 0])
         yield from self._stroke(env, noise, pulled, 4, np.array([-0.02, 0, 0.1]))
 
-    def _close(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+    def _close(self, env: TaskEnv, noise: ExpertNoise) -> Iterator[Action]:
         closed = self.front + HANDLE_LOCAL + np.array([0.01, 0, 0])
         yield from self._stroke(env, noise, closed, 3, np.array([-0.03, 0, 0.12]))
 
     def _place(self, dz: float) -> np.ndarray:
         return self.body_pos("drawer") + np.array([0.08, 0, dz])
 
-    def _place_inside(self, env: Env, noise: ExpertNoise, ok: Callable[[], bool] = lambda: True) -> Iterator[Action]:
+    def _place_inside(self, env: TaskEnv, noise: ExpertNoise,
+                      ok: Callable[[], bool] = lambda: True) -> Iterator[Action]:
         # carry over the drawer, rest the object on its floor (DRAWER_FLOOR above the drawer body) and
         # let go there; the carry is abandoned once ok() fails (a drop)
         yield from guarded(goto(env, lambda: self._place(0.17), 1.0, tol=0.01, noise=noise), ok)
@@ -197,7 +195,7 @@ class DrawerCycle(Task):
             yield from hold(env, 0.0, 4, noise=noise)
             yield from goto(env, lambda: self._place(0.2), 0.0, tol=0.01, noise=noise)
 
-    def script(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+    def script(self, env: TaskEnv, noise: ExpertNoise) -> Iterator[Action]:
         """Grasp handle, pull, release; pick object, drop in drawer; grasp handle, push, release."""
         yield from self._open(env, noise)
         yield from pick(env, lambda: self.body_pos("object"), 0.12, 0.0, noise=noise)
@@ -206,7 +204,7 @@ class DrawerCycle(Task):
         while True:
             yield from hold(env, 0.0, 1, noise=noise)
 
-    def replan_phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+    def replan_phase(self, env: TaskEnv, noise: ExpertNoise) -> Iterator[Action]:
         """Next phase from the state: open the drawer, (re-)grasp the object, place it, release, close."""
         held = lambda: self.pinched("object")  # noqa: E731
         if self._inside():

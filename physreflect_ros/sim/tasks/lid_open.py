@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -13,6 +12,7 @@ from physreflect_ros.sim.tasks.base import (
     Action,
     ExpertNoise,
     Task,
+    TaskEnv,
     box,
     fmt,
     free_box,
@@ -22,9 +22,6 @@ from physreflect_ros.sim.tasks.base import (
     open_box,
     pick,
 )
-
-if TYPE_CHECKING:
-    from physreflect_ros.sim.env import Env
 
 OPEN_STOP = 1.85  # rad, hinge stop past vertical: an opened lid rests there under gravity
 FIN_LOCAL = np.array([-0.118, 0.0, 0.027])  # grasp point of the fin in the lid (hinge) frame
@@ -159,13 +156,13 @@ class LidOpen(Task):
             "lid_angle": self.angle(),
         }
 
-    def _arc(self, env: Env, a0: float, a1: float, n: int, noise: ExpertNoise) -> Iterator[Action]:
+    def _arc(self, env: TaskEnv, a0: float, a1: float, n: int, noise: ExpertNoise) -> Iterator[Action]:
         # follow the fin's circle around the hinge; the pinch lets the fin pivot between the pads
         for a in np.linspace(a0, a1, n):
             yield from goto(env, self.fin_point(float(a)), 1.0, tol=0.008, max_steps=3, speed=0.04, noise=noise)
 
     def _swing(
-        self, env: Env, noise: ExpertNoise, start: Callable[[], float], end: float, pinch_tol: float,
+        self, env: TaskEnv, noise: ExpertNoise, start: Callable[[], float], end: float, pinch_tol: float,
         *, track: bool = True,
     ) -> Iterator[Action]:
         # pinch the fin from above, swing the lid along its arc from start() to end, let go and rise;
@@ -180,7 +177,8 @@ class LidOpen(Task):
         yield from hold(env, 0.0, 3, noise=noise)
         yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.1]), 0.0, tol=0.01, noise=noise)
 
-    def _place_on_mark(self, env: Env, noise: ExpertNoise, ok: Callable[[], bool] = lambda: True) -> Iterator[Action]:
+    def _place_on_mark(self, env: TaskEnv, noise: ExpertNoise,
+                       ok: Callable[[], bool] = lambda: True) -> Iterator[Action]:
         # carry over the mark, lower, let go and rise; the carry is abandoned once ok() fails (a drop)
         yield from guarded(goto(env, self.goal + np.array([0, 0, 0.15]), 1.0, tol=0.01, noise=noise), ok)
         low = self.goal + np.array([0, 0, 0.012 + 2 * self.obj_half[2] - 0.02])
@@ -189,7 +187,7 @@ class LidOpen(Task):
             yield from hold(env, 0.0, 4, noise=noise)
             yield from goto(env, env.physics.tcp_pos() + np.array([0, 0, 0.12]), 0.0, tol=0.01, noise=noise)
 
-    def script(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+    def script(self, env: TaskEnv, noise: ExpertNoise) -> Iterator[Action]:
         """Pinch fin, swing lid open along its arc, release; pick object onto mark; pinch fin, swing closed."""
         yield from self._swing(env, noise, lambda: 0.1, OPEN_STOP - 0.05, 0.004, track=False)
         yield from pick(env, lambda: self.body_pos("object"), 0.2, 0.01, noise=noise)
@@ -198,7 +196,7 @@ class LidOpen(Task):
         while True:
             yield from hold(env, 0.0, 1, noise=noise)
 
-    def replan_phase(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+    def replan_phase(self, env: TaskEnv, noise: ExpertNoise) -> Iterator[Action]:
         """Next phase from the state: open the lid, (re-)grasp the object, carry it, release, close the lid."""
         held = lambda: self.pinched("object")  # noqa: E731
         if self._at_goal():

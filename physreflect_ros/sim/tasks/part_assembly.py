@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -13,6 +12,7 @@ from physreflect_ros.sim.tasks.base import (
     Action,
     ExpertNoise,
     Task,
+    TaskEnv,
     box,
     fmt,
     free_box,
@@ -20,9 +20,6 @@ from physreflect_ros.sim.tasks.base import (
     hold,
     move_action,
 )
-
-if TYPE_CHECKING:
-    from physreflect_ros.sim.env import Env
 
 SOCKET_H = 0.05  # m, socket wall height
 SEAT_TOP = 0.03  # m, height of the seat surface before pressing
@@ -169,7 +166,7 @@ class PartAssembly(Task):
             "max_seat_force": self.max_seat_force,
         }
 
-    def script(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+    def script(self, env: TaskEnv, noise: ExpertNoise) -> Iterator[Action]:
         """Pick the peg, align its axis with the socket, insert, press with a force ramp, release."""
         top = lambda dz: self.body_pos("peg") + np.array([0, 0, self.peg_half[2] + dz])  # noqa: E731
         yield from goto(env, lambda: top(0.1), 0.0, tol=0.01, noise=noise)

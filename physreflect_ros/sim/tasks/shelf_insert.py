@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -12,6 +11,7 @@ from physreflect_ros.sim.tasks.base import (
     Action,
     ExpertNoise,
     Task,
+    TaskEnv,
     box,
     fmt,
     free_box,
@@ -19,9 +19,6 @@ from physreflect_ros.sim.tasks.base import (
     hold,
     move_action,
 )
-
-if TYPE_CHECKING:
-    from physreflect_ros.sim.env import Env
 
 RAIL_H = 0.05  # m, slot depth
 RAIL_LEN = 0.07  # m, half length of the slot along y
@@ -140,7 +137,7 @@ class ShelfInsert(Task):
             "tilt": float(np.arccos(np.clip(self.body_mat("block")[2, 2], -1, 1))),
         }
 
-    def script(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+    def script(self, env: TaskEnv, noise: ExpertNoise) -> Iterator[Action]:
         """Pick the block by its top, carry over the slot, servo the block (not the tcp) onto the slot axis, lower."""
         top = lambda dz: self.body_pos("block") + np.array([0, 0, self.obj_half[2] + dz])  # noqa: E731
         yield from goto(env, lambda: top(0.1), 0.0, tol=0.01, noise=noise)

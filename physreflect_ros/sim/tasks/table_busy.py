@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -13,6 +12,7 @@ from physreflect_ros.sim.tasks.base import (
     Action,
     ExpertNoise,
     Task,
+    TaskEnv,
     fmt,
     free_box,
     goto,
@@ -20,9 +20,6 @@ from physreflect_ros.sim.tasks.base import (
     open_box,
     set_down,
 )
-
-if TYPE_CHECKING:
-    from physreflect_ros.sim.env import Env
 
 N_CLUTTER = 3
 KNOCK_DIST = 0.05  # m: a distractor moved further than this counts as knocked
@@ -157,7 +154,7 @@ class TableBusy(Task):
         mis = float(np.linalg.norm(self.body_pos("target")[:2] - self.container[:2]))
         return {"clutter_max_displacement": disp, "misalignment": mis, "knocked": float(len(self.knocked()))}
 
-    def script(self, env: Env, noise: ExpertNoise) -> Iterator[Action]:
+    def script(self, env: TaskEnv, noise: ExpertNoise) -> Iterator[Action]:
         """Top-down pick of the target, carry high, lower into the container, release, retreat."""
 
         def tgt() -> np.ndarray:
