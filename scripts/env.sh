@@ -7,3 +7,5 @@ if [ -z "${ROS_DOMAIN_ID:-}" ]; then
   export ROS_DOMAIN_ID=$(( 10 + $$ % 90 ))
 fi
 export MUJOCO_GL=${MUJOCO_GL:-egl}
+# Ray (eval --ray): never send usage statistics anywhere
+export RAY_USAGE_STATS_ENABLED=0

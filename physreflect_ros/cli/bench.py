@@ -1,4 +1,12 @@
-"""`physreflect bench graph`: decision steps/s through the ROS graph next to the in-process runner.
+"""`physreflect bench`: every benchmark that prints figures, in one place.
+
+  graph      decision steps/s through the ROS graph next to the in-process runner, peak RSS per node
+  energy     E_feas scoring latency, K candidates x H steps (also: train bench-energy)
+  replay     replay's transitions/s against a bare rosbags read of the same bags (also: replay --bench)
+  parallel   one eval on local workers and on Ray: wall times, their ratio, identical records
+  selection  the outcome oracle over the policy's candidates: the headroom of any verifier
+
+`bench graph`:
 
 Runs the same episodes (same seeds, same checkpoints, same variant) twice: in this process with
 graph.episode.run_episode, then through the full graph of separate node processes over DDS with
@@ -24,9 +32,12 @@ from physreflect_ros.cli.levels import LEVEL_NAMES
 
 
 def register(subparsers: Any) -> None:
-    """Add the `bench` subcommand with `graph`."""
-    p = subparsers.add_parser("bench", help="benchmarks that print figures (graph throughput, memory)",
-                              description=__doc__)
+    """Add the `bench` subcommand and its benchmarks."""
+    from physreflect_ros.cli import replay
+    from physreflect_ros.core import bench as energy_bench
+
+    p = subparsers.add_parser("bench", help="benchmarks that print figures (graph, energy, replay, parallel, oracle)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="bench_command", metavar="SUBCOMMAND")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
     g = sub.add_parser("graph", help="decision steps/s: ROS graph vs in-process, and peak RSS per node",
@@ -44,6 +55,30 @@ def register(subparsers: Any) -> None:
                         "both = rclpy, then static, in one run")
     g.add_argument("--json", action="store_true", help="print JSON")
     g.set_defaults(func=run_graph_bench)
+    en = sub.add_parser("energy", help="E_feas scoring latency (K candidates x H steps)",
+                        description=energy_bench.__doc__)
+    energy_bench.add_arguments(en)
+    en.set_defaults(func=energy_bench.run_from_args)
+    rp = sub.add_parser("replay", help="replay's transitions/s against a bare rosbags read of the same bags",
+                        description=replay.__doc__)
+    replay.add_arguments(rp)
+    rp.set_defaults(func=replay.run, bench=True)
+    par = sub.add_parser("parallel", help="one eval on local workers and on Ray: wall times, their ratio, same records",
+                         description=run_parallel_bench.__doc__)
+    par.add_argument("--tasks", default="all", help="comma list of tasks, or 'all' (default)")
+    par.add_argument("--variants", default="all", help="comma list of variants, or 'all' (default)")
+    par.add_argument("--episodes", type=int, default=2, help="episodes per seed (default 2)")
+    par.add_argument("--seeds", default="555", help="base seeds, comma list (default 555, a development seed)")
+    par.add_argument("--max-steps", type=int, default=0, help="step cap per episode (0 = the task's own)")
+    par.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    par.add_argument("--ray", default="local", metavar="ADDRESS",
+                     help="Ray cluster ('local': a private instance on this machine's cores, default; "
+                          "'auto'; an address)")
+    par.add_argument("--models", type=Path, default=Path("models"), help="checkpoint folder")
+    par.add_argument("--out", type=Path, default=None,
+                     help="keep both runs' folders here (default: a temporary folder)")
+    par.add_argument("--json", action="store_true", help="print JSON")
+    par.set_defaults(func=run_parallel_bench)
     sel = sub.add_parser(
         "selection", help="headroom of candidate selection: an outcome oracle vs base, argmin E and the rule",
         description=module_doc("physreflect_ros.eval.oracle"), formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -178,6 +213,67 @@ def run_selection_bench(args: argparse.Namespace) -> int:
         print(f"wall {summary['config']['wall_s']} s; success in %, Wilson 95% CI; AUROC of E_feas (E1: the executed "
               "step alone) for bad vs good candidates on the oracle's states; rho: mean within-state Spearman")
     return 0
+
+
+# what differs between two runs of the same episode: how long it took, when and in which process, not what happened
+TIMING_FIELDS = ("wall_s", "decision_ms", "step_period_ms", "finished_at", "pid")
+
+
+def comparable(rec: dict[str, Any]) -> str:
+    """An episode record without its timing fields, as canonical JSON."""
+    return json.dumps({k: v for k, v in rec.items() if k not in TIMING_FIELDS}, sort_keys=True)
+
+
+def run_parallel_bench(args: argparse.Namespace) -> int:
+    """Run the same in-process eval on local worker processes, then as Ray tasks, and print both wall
+    times, their ratio and whether the episode records (timing fields aside) are identical."""
+    import shutil
+    import sys
+
+    from physreflect_ros.eval import runner
+    from physreflect_ros.eval.errors import EvalConfigError, EvalError
+    from physreflect_ros.eval.records import TASKS, VARIANTS, record_key
+    from physreflect_ros.parallel import ParallelError, ray_cpus
+
+    tmp = None
+    try:
+        tasks = runner.parse_names(args.tasks, TASKS, "task")
+        variants = runner.parse_names(args.variants, VARIANTS, "variant")
+        seeds = runner.parse_seeds(args.seeds)
+        out = args.out or Path(tmp := tempfile.mkdtemp(prefix="bench_parallel_"))
+        common = {"tasks": tasks, "variants": variants, "seeds": seeds, "episodes": args.episodes,
+                  "models": args.models, "max_steps": args.max_steps}
+        local = runner.EvalConfig(out=out / "local", workers=args.workers, **common)
+        on_ray = runner.EvalConfig(out=out / "ray", workers=args.workers, ray=args.ray, **common)
+        for c in (local, on_ray):
+            if (c.out / "episodes.jsonl").exists():
+                msg = f"{c.out} already holds a run: give a new --out"
+                raise EvalConfigError(msg)
+        print(f"[bench parallel] {len(local.jobs())} episodes, local: {args.workers} workers", file=sys.stderr)
+        a = runner.run_eval(local)
+        cpus = ray_cpus(args.ray)
+        print(f"[bench parallel] the same on Ray ({args.ray}, {cpus} CPUs)", file=sys.stderr)
+        b = runner.run_eval(on_ray)
+    except (EvalConfigError, EvalError, ParallelError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    ra = {record_key(r): comparable(r) for r in a.records}
+    rb = {record_key(r): comparable(r) for r in b.records}
+    differ = sorted(k for k in ra.keys() | rb.keys() if ra.get(k) != rb.get(k))
+    doc = {"episodes": len(ra), "local_workers": args.workers, "local_wall_s": round(a.wall_s, 1),
+           "ray": args.ray, "ray_cpus": cpus, "ray_wall_s": round(b.wall_s, 1),
+           "ratio_ray_to_local": round(b.wall_s / a.wall_s, 3) if a.wall_s > 0 else None,
+           "identical_records": not differ, "differing": [str(k) for k in differ[:10]]}
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        print(f"episodes {doc['episodes']}: local {args.workers} workers {doc['local_wall_s']} s, Ray ({args.ray}, "
+              f"{cpus} CPUs) {doc['ray_wall_s']} s, ratio {doc['ratio_ray_to_local']}; records identical "
+              f"(timing fields aside): {'yes' if not differ else f'no, {len(differ)} differ'}")
+    return 0 if not differ else 1
 
 
 def run_graph_bench(args: argparse.Namespace) -> int:

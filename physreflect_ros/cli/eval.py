@@ -36,6 +36,10 @@ def register(subparsers: Any) -> None:
                    help=f"base seed or comma list of base seeds (default {DEFAULT_SEEDS}: 5 x 20 = 100 per cell)")
     p.add_argument("--disturb", choices=LEVEL_NAMES, default="none", help="disturbance level")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes, in-process mode (default 1)")
+    p.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the episodes as Ray tasks (one CPU each) on the cluster at ADDRESS ('auto': the one "
+                        "`ray start` runs on this machine; 'local': a private instance on this machine's cores); "
+                        "records identical to --workers'")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--graph", dest="mode", action="store_const", const="graph",
                       help="run the episodes through the ROS graph of node processes over DDS")
@@ -81,6 +85,8 @@ def canonical_argv(args: argparse.Namespace, tasks: tuple[str, ...], variants: t
         argv += ["--params", str(f)]
     if args.mode == "graph":
         argv += ["--episode-timeout", str(args.episode_timeout)]
+    if args.ray is not None:
+        argv += ["--ray", str(args.ray)]
     if args.bootstrap != 10_000:
         argv += ["--bootstrap", str(args.bootstrap)]
     if args.bootstrap_seed is not None:
@@ -98,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
     from physreflect_ros.eval.records import VARIANTS as R_VARIANTS
     from physreflect_ros.eval.report import write_all
     from physreflect_ros.eval.stats import BOOTSTRAP_SEED
+    from physreflect_ros.parallel import ParallelError
 
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
     try:
@@ -112,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
                                 models=args.models, disturb=args.disturb, max_steps=args.max_steps,
                                 workers=args.workers, mode=args.mode, expert=args.expert,
                                 episode_timeout_s=args.episode_timeout, domain_id=args.domain_id, argv=argv,
-                                reflector=args.reflector, params_files=tuple(args.params))
+                                reflector=args.reflector, params_files=tuple(args.params), ray=args.ray)
     except EvalConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -127,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
         else:
             n_jobs = len(cfg.jobs())
             say(f"[eval] {n_jobs} episodes ({len(tasks)} tasks x {len(variants) + int(cfg.expert)} rows x "
-                f"{len(seeds)} seeds x {cfg.episodes}), {cfg.mode}, {cfg.workers} worker(s), out {cfg.out}")
+                f"{len(seeds)} seeds x {cfg.episodes}), {cfg.mode}, "
+                + (f"Ray tasks on {cfg.ray}" if cfg.ray else f"{cfg.workers} worker(s)") + f", out {cfg.out}")
             outcome = runner.run_eval(cfg, progress=not args.no_progress, log=say)
             records = outcome.records
             if outcome.bad_lines:
@@ -137,6 +145,9 @@ def run(args: argparse.Namespace) -> int:
     except EvalError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exit_code(exc)
+    except ParallelError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if not records:
         return code
     meta = runner.run_meta(cfg, argv, hashes)

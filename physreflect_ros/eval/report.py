@@ -340,7 +340,7 @@ def render_markdown(res: Mapping[str, Any], meta: Mapping[str, Any], figures: Se
               f"i.e. {res['episodes_per_cell']} episodes per task x variant; episode e of seed s of task T runs "
               "sim seed graph.episode.episode_seed(s, T, e), the same for every variant (paired)",
               f"- Disturbances: {cfg['disturb']}; step cap: {cfg['max_steps'] or 'task default'}; mode: {cfg['mode']}; "
-              f"workers: {cfg['workers']}",
+              + (f"Ray tasks on {cfg['ray']}" if cfg.get("ray") else f"workers: {cfg['workers']}"),
               f"- Models: {cfg['models']} (sha256 " + ", ".join(f"{k} {v[:12]}" for k, v in
                                                               meta["checkpoints"].items()) + ")"]
     if cfg.get("execution"):

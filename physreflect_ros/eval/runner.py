@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import platform
 import sys
@@ -24,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from physreflect_ros import parallel
 from physreflect_ros.eval.errors import EvalConfigError, EvalError, ResumeError
 from physreflect_ros.eval.records import (
     DISTURBANCE_LEVELS,
@@ -97,6 +97,8 @@ class EvalConfig:
     reflector: Path | None = None
     # `--params FILE`s, read after params/<node>.yaml in both modes (graph.params.execution_params)
     params_files: tuple[Path, ...] = ()
+    # in-process: run the episodes as Ray tasks on this cluster ('auto', 'local' or an address); None: workers
+    ray: str | None = None
 
     def __post_init__(self) -> None:
         from physreflect_ros.core.errors import ConfigError
@@ -134,6 +136,10 @@ class EvalConfig:
             if not ok:
                 msg = f"EvalConfig.{name} must be {want}, got {getattr(self, name)!r}"
                 raise EvalConfigError(msg)
+        if self.ray is not None and (self.mode != "in_process" or not str(self.ray).strip()):
+            msg = (f"--ray runs in-process episodes on a Ray cluster: it needs an address and --in-process, "
+                   f"got {self.ray!r}")
+            raise EvalConfigError(msg)
         if self.mode == "graph" and self.workers != 1:
             msg = f"--graph runs one graph launch at a time: --workers must be 1, got {self.workers}"
             raise EvalConfigError(msg)
@@ -156,6 +162,7 @@ class EvalConfig:
             "episode_timeout_s": self.episode_timeout_s, "record_version": RECORD_VERSION,
             "reflector": None if self.reflector is None else str(self.reflector),
             "params_files": [str(f) for f in self.params_files], "execution": dict(self.execution),
+            "ray": self.ray,
         }
 
 
@@ -312,31 +319,9 @@ def run_job(job: Job, cfg_d: Mapping[str, Any]) -> dict[str, Any]:
     return rec
 
 
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-def _worker_init() -> None:
-    # one intra-op thread per worker, so W workers use W cores and every worker computes what a single
-    # process computes (the BLAS pools were sized from the environment the pool was spawned with)
-    import torch
-
-    torch.set_num_threads(1)
-
-
-def single_thread_pool(workers: int) -> Any:
-    """A spawn-context pool of workers that each run torch and BLAS on one thread."""
-    ctx = mp.get_context("spawn")
-    # children read these when numpy/torch start: set before spawning, restored afterwards
-    saved = {k: os.environ.get(k) for k in THREAD_VARS}
-    os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
-    try:
-        return ctx.Pool(workers, initializer=_worker_init)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+# the local pool and the Ray tasks live in physreflect_ros.parallel (single_thread_pool kept importable here)
+THREAD_VARS = parallel.THREAD_VARS
+single_thread_pool = parallel.single_thread_pool
 
 
 def _worker_run(args: tuple[Job, dict[str, Any]]) -> dict[str, Any]:
@@ -417,13 +402,13 @@ def run_eval(cfg: EvalConfig, *, progress: bool = True, log: Log | None = None) 
                 for job in (j for j in todo if j.variant == EXPERT):
                     emit(run_job(job, cfg_d))
                 run_graph_jobs([j for j in todo if j.variant != EXPERT], cfg, emit, say)
-            elif cfg.workers == 1 or len(todo) <= 1:
+            elif cfg.ray is None and (cfg.workers == 1 or len(todo) <= 1):
                 for job in todo:
                     emit(run_job(job, cfg_d))
             else:
-                with single_thread_pool(min(cfg.workers, len(todo))) as pool:
-                    for rec in pool.imap_unordered(_worker_run, [(j, cfg_d) for j in todo], chunksize=1):
-                        emit(rec)
+                for rec in parallel.map_unordered(_worker_run, [(j, cfg_d) for j in todo], workers=cfg.workers,
+                                                  ray=cfg.ray):
+                    emit(rec)
     except KeyboardInterrupt:
         interrupted = True
         say(f"[eval] interrupted after {n_run} new episodes; rerun the same command to resume")
@@ -434,7 +419,7 @@ def run_eval(cfg: EvalConfig, *, progress: bool = True, log: Log | None = None) 
         with (cfg.out / SESSIONS_FILE).open("a", encoding="utf-8") as f:
             f.write(json.dumps({"started": started, "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                                 "wall_s": round(wall, 2), "jobs": len(jobs), "skipped": n_skip, "run": n_run,
-                                "workers": cfg.workers, "mode": cfg.mode, "interrupted": interrupted,
+                                "workers": cfg.workers, "ray": cfg.ray, "mode": cfg.mode, "interrupted": interrupted,
                                 "argv": cfg.argv}) + "\n")
     contents = read_episodes(log_path)
     by_key = {record_key(r): r for r in contents.records}
