@@ -29,6 +29,15 @@ def test_bad_domain_ids_are_refused_by_name(bad: str) -> None:
         parse_domain_id(bad)
 
 
+def test_a_bad_domain_id_in_the_environment_is_one_line_not_a_traceback(monkeypatch, capsys) -> None:
+    from physreflect_ros.cli.main import main
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", "500")
+    assert main(["info"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == "error: ROS_DOMAIN_ID must be in 0..101, got 500"
+
+
 def test_picked_domains_differ_between_runs() -> None:
     assert len({pick_domain_id(s) for s in range(90)}) == 90
 

@@ -12,7 +12,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from physreflect_ros.rosenv import apply_ros_env
+from physreflect_ros.rosenv import RosEnvError, apply_ros_env
 
 # modules under physreflect_ros.cli, in the order --help lists them
 SUBCOMMAND_MODULES: tuple[str, ...] = (
@@ -55,7 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse arguments and run the chosen subcommand; returns the process exit code."""
     # before anything can start DDS (here or in a child process): loopback only, a domain of our own
-    apply_ros_env()
+    try:
+        apply_ros_env()
+    except RosEnvError as exc:  # e.g. ROS_DOMAIN_ID=500: one line naming the variable, not a traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     func = getattr(args, "func", None)

@@ -12,6 +12,15 @@ from typing import Any
 def register(subparsers: Any) -> None:
     """Add the `replay` subcommand."""
     p = subparsers.add_parser("replay", help="replay bags into the failure dataset D_fail", description=__doc__)
+    add_arguments(p)
+    p.add_argument("--bench", action="store_true",
+                   help="also time a bare rosbags read + deserialize of the same bags and print both rates "
+                        "(also: physreflect bench replay)")
+    p.set_defaults(func=run)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of replay (shared with `physreflect bench replay`)."""
     p.add_argument("paths", nargs="+", type=Path, help="bag folders, .mcap files, or folders of bags")
     p.add_argument("--out", type=Path, required=True, help="output folder (must be new or empty)")
     p.add_argument("--tau-delta", type=float, default=None,
@@ -23,9 +32,6 @@ def register(subparsers: Any) -> None:
     p.add_argument("--shard-size", type=int, default=5000, help="records per npz shard (bounds memory)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.add_argument("--bench", action="store_true",
-                   help="also time a bare rosbags read + deserialize of the same bags and print both rates")
-    p.set_defaults(func=run)
 
 
 def bare_read_rate(paths: list[Path]) -> tuple[int, float]:
