@@ -182,4 +182,29 @@ def check_committed(pipe: Pipeline, lock: dict[str, Any], root: Path) -> list[st
     for st in plan(pipe, lock, root):
         if st.stale:
             problems.append(st.line())
+    return problems + fingerprint_problems(root)
+
+
+def fingerprint_problems(root: Path, results: str = "results", models: str = "models") -> list[str]:
+    """Reports that name a checkpoint other than the committed one (results/*/config.json's fingerprint).
+
+    An independent check of the lock: each evaluation records the sha256 of every checkpoint it
+    loaded, so a report left behind by a retrained model is caught even if the lock was edited.
+    """
+    from physreflect_ros.pipeline.hashing import file_sha256
+
+    root = Path(root)
+    problems = []
+    for cfg in sorted((root / results).glob("*/config.json")):
+        try:
+            fp = json.loads(cfg.read_text(encoding="utf-8"))["fingerprint"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            problems.append(f"{cfg.relative_to(root)}: no fingerprint (not an eval report)")
+            continue
+        for kind, sha in sorted((fp.get("checkpoints") or {}).items()):
+            ck = root / models / kind / "checkpoint.pt"
+            now = file_sha256(ck) if ck.is_file() else None
+            if now != sha:
+                problems.append(f"{cfg.parent.relative_to(root)} ran with {kind} checkpoint {sha[:12]}, but "
+                                f"{ck.relative_to(root)} is {now[:12] if now else 'missing'}")
     return problems
