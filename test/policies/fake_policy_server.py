@@ -5,6 +5,13 @@ keeps it in `requests`, and answers according to `mode` (or the next entry of `s
 request): good, error ("error" with HTTP 200, as OpenVLA's deploy.py does), sleep (answer after
 `delay_s`), wrong_shape, nan, malformed (truncated JSON), http500, object_dtype (a json-numpy
 object array, which must never be unpickled), redirect (307).
+
+`norm_stats` makes the OpenVLA stand-in behave like deploy.py over a checkpoint trained on those
+datasets: prismatic's predict_action asserts on a missing unnorm_key (more than one dataset) or
+an unknown one, and deploy.py catches it, logs the keys and answers "error" with HTTP 200.
+`num_images` does the same for OFT's deploy.py (--num_images_in_input, default 3 there): its
+get_vla_action stacks full_image and every key containing "wrist", and a model built for another
+count raises; the reply is "error".
 """
 
 from __future__ import annotations
@@ -37,8 +44,12 @@ class FakePolicyServer:
     def __init__(self, protocol: str = "openvla", *, mode: str = "good", script: Sequence[str] = (),
                  action: Sequence[float] = (0.01, -0.02, 0.005, 0.0, 0.0, 0.1, 1.0), chunk_len: int = 8,
                  delay_s: float = 1.0, encoding: str = "json_numpy",
-                 reply: Callable[[Any], Any] | None = None) -> None:
+                 reply: Callable[[Any], Any] | None = None, norm_stats: Sequence[str] = (),
+                 num_images: int = 0) -> None:
         self.protocol = protocol
+        self.norm_stats = tuple(norm_stats)
+        self.num_images = num_images
+        self.log: list[str] = []  # what the real server would write to its log
         self.mode = mode
         self.script = list(script)
         self.action = np.asarray(action, dtype=np.float64)
@@ -88,6 +99,26 @@ class FakePolicyServer:
             return list(self.chunk())  # OFT: JSONResponse(list of np arrays)
         return self.action  # OpenVLA: JSONResponse(np array)
 
+    def refuses(self, payload: Any) -> bool:
+        """Whether the real deploy script's model call would raise on this request (logged, not sent)."""
+        if self.protocol == "openvla" and self.norm_stats:
+            key = payload.get("unnorm_key")
+            if key is None and len(self.norm_stats) != 1:
+                self.log.append("Your model was trained on more than one dataset, please pass a `unnorm_key` from "
+                                f"the following options to choose the statistics: {self.norm_stats}")
+                return True
+            if key is not None and key not in self.norm_stats:
+                self.log.append("The `unnorm_key` you chose is not in the set of available dataset statistics, "
+                                f"please choose from: {self.norm_stats}")
+                return True
+        if self.protocol == "oft" and self.num_images:
+            # get_vla_action: full_image plus every key with "wrist" in it, into a model built for num_images
+            got = int("full_image" in payload) + sum("wrist" in k for k in payload)
+            if got != self.num_images:
+                self.log.append(f"the vision backbone expects {self.num_images} images, got {got}")
+                return True
+        return False
+
     def _bad(self, mode: str) -> Any:
         if mode == "wrong_shape":
             return np.zeros(6) if self.protocol == "openvla" else [np.zeros(6)] * 3
@@ -127,6 +158,8 @@ class FakePolicyServer:
                 if mode == "sleep":
                     time.sleep(server.delay_s)
                     mode = "good"
+                if mode == "good" and server.refuses(payload):
+                    mode = "error"
                 if mode == "good":
                     self._send(200, server._dump(server._good(payload)))
                 elif mode == "error":

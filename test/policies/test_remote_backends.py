@@ -3,6 +3,7 @@ K-candidate strategy, and that a bad reply never becomes an action."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -256,3 +257,36 @@ def test_a_bad_reply_raises_and_yields_no_candidates(name: str, protocol: str, k
         if mode != "refused":
             srv.mode = "good"
             assert np.all(np.isfinite(sample(b)))
+
+
+# counterparts of the real deploy scripts' failure modes --------------------------------------------
+def test_openvla_without_unnorm_key_on_a_multi_dataset_model_says_to_set_it() -> None:
+    # openvla/openvla-7b: many datasets, so prismatic asserts without an unnorm_key and deploy.py answers "error"
+    with FakePolicyServer("openvla", norm_stats=("bridge_orig", "fractal20220817_data")) as srv:
+        with pytest.raises(PolicyServerError) as err:
+            sample(backend("openvla", srv.url))
+        assert "more than one dataset" in srv.log[-1]
+        msg = str(err.value)
+        assert "no unnorm_key was sent" in msg and "policy_sampler's unnorm_key" in msg and "bridge_orig" in msg
+        assert srv.url in msg
+        # with a key the checkpoint knows, the same server answers
+        assert sample(backend("openvla", srv.url, unnorm_key="bridge_orig")).shape == (16, 8, 7)
+        with pytest.raises(PolicyServerError, match="check that unnorm_key 'libero' is one of"):
+            sample(backend("openvla", srv.url, unnorm_key="libero"))
+
+
+def test_openvla_error_that_names_the_keys_is_passed_on() -> None:
+    said = {"error": "please pass a `unnorm_key` from the following options: dict_keys(['bridge_orig', 'kuka'])"}
+    with FakePolicyServer("openvla", reply=lambda _p: said) as srv:
+        with pytest.raises(PolicyServerError, match="the server offers: bridge_orig, kuka"):
+            sample(backend("openvla", srv.url))
+
+
+def test_oft_sends_the_two_images_the_documented_server_command_expects() -> None:
+    # docs/robot.md's command starts OFT's deploy.py with --num_images_in_input 2 (full + wrist)
+    with FakePolicyServer("oft", num_images=2) as srv:
+        assert sample(backend("openvla_oft", srv.url)).shape[0] == 16
+    assert "--num_images_in_input 2" in (Path(__file__).resolve().parents[2] / "docs/robot.md").read_text()
+    # the script's own default (3) refuses our two images, and the error says so by URL
+    with FakePolicyServer("oft", num_images=3) as srv, pytest.raises(PolicyServerError, match="error"):
+        sample(backend("openvla_oft", srv.url))

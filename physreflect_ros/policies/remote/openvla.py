@@ -20,6 +20,7 @@ The abstract state is not sent: OpenVLA sees only the image and the instruction.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -51,9 +52,36 @@ def unwrap_reply(reply: Any, keys: tuple[str, ...]) -> Any:
     return reply
 
 
-def parse_openvla_reply(reply: Any) -> np.ndarray:
-    """(7,) float64 action of an OpenVLA /act reply; ReplyError for 'error', wrong shape or NaN."""
-    return as_action(unwrap_reply(reply, ("action", "actions")))
+# the multi-dataset checkpoints answer "error" unless told which dataset's statistics de-normalize
+# the action (prismatic's _check_unnorm_key asserts; deploy.py logs it and replies "error")
+UNNORM_EXAMPLES = ("bridge_orig", "fractal20220817_data", "libero_spatial_no_noops")
+
+
+def unnorm_hint(unnorm_key: str, said: str = "") -> str:
+    """What to tell the user when an OpenVLA server answers 'error': most often the unnorm_key."""
+    keys = re.findall(r"'([A-Za-z0-9_.\-]+)'", said[said.find("unnorm_key"):]) if "unnorm_key" in said else []
+    offered = f"; the server offers: {', '.join(keys[:20])}" if keys else ""
+    if not unnorm_key:
+        return ("no unnorm_key was sent, and a checkpoint trained on several datasets (openvla/openvla-7b) "
+                "refuses to de-normalize without one: set policy_sampler's unnorm_key (--params FILE) to the "
+                f"dataset whose action statistics fit this arm, e.g. {' or '.join(UNNORM_EXAMPLES[:2])}{offered} "
+                "(the server's log lists its keys after 'please pass a `unnorm_key` from the following options')")
+    return (f"check that unnorm_key {unnorm_key!r} is one of the checkpoint's datasets{offered} (the server's log "
+            "lists them); otherwise see the server's log for the exception")
+
+
+def parse_openvla_reply(reply: Any, unnorm_key: str | None = None) -> np.ndarray:
+    """(7,) float64 action of an OpenVLA /act reply; ReplyError for 'error', wrong shape or NaN.
+
+    With unnorm_key given (the one sent), an 'error' reply says what most likely caused it."""
+    try:
+        return as_action(unwrap_reply(reply, ("action", "actions")))
+    except ReplyError as exc:
+        if unnorm_key is None or exc.kind != "error_reply":
+            raise
+        said = str(reply.get("error", "")) if isinstance(reply, dict) else ""
+        msg = f"{exc}; {unnorm_hint(unnorm_key, said)}"
+        raise ReplyError(msg, kind="error_reply") from None
 
 
 class OpenVLAPolicy(ServerPolicy):
@@ -74,6 +102,7 @@ class OpenVLAPolicy(ServerPolicy):
             payload["unnorm_key"] = self.unnorm_key
 
         def fetch() -> np.ndarray:
-            return self.client.post(self.path, payload, encoding="json_numpy", parse=parse_openvla_reply)[None]
+            return self.client.post(self.path, payload, encoding="json_numpy",
+                                    parse=lambda r: parse_openvla_reply(r, self.unnorm_key))[None]
         chunk = self.cached([img, instruction, self.unnorm_key], fetch)
         return self.to_segment(chunk, horizon)
