@@ -277,9 +277,9 @@ def test_openvla_without_unnorm_key_on_a_multi_dataset_model_says_to_set_it() ->
 
 def test_openvla_error_that_names_the_keys_is_passed_on() -> None:
     said = {"error": "please pass a `unnorm_key` from the following options: dict_keys(['bridge_orig', 'kuka'])"}
-    with FakePolicyServer("openvla", reply=lambda _p: said) as srv:
-        with pytest.raises(PolicyServerError, match="the server offers: bridge_orig, kuka"):
-            sample(backend("openvla", srv.url))
+    with FakePolicyServer("openvla", reply=lambda _p: said) as srv, \
+            pytest.raises(PolicyServerError, match="the server offers: bridge_orig, kuka"):
+        sample(backend("openvla", srv.url))
 
 
 def test_oft_sends_the_two_images_the_documented_server_command_expects() -> None:
