@@ -103,16 +103,16 @@ def run(args: argparse.Namespace) -> int:
     launcher = Launcher(specs, log_dir=log_dir, domain_id=args.domain_id, on_death=args.on_death)
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
     say(f"[run] graph of {len(specs)} nodes, ROS_DOMAIN_ID={launcher.domain_id}, logs in {log_dir}")
-    outcomes = []
+    outcomes: list[Any] = []  # filled episode by episode, so an interrupted run still reports the finished ones
     code = 0
     launcher.start()
     try:
-        outcomes = _drive(args, launcher, say, episode_seed)
+        _drive(args, launcher, say, episode_seed, outcomes)
     except (LaunchError, RuntimeError) as exc:
         say(f"[run] error: {exc}")
         code = 1
     except KeyboardInterrupt:
-        say("[run] interrupted")
+        say(f"[run] interrupted after {len(outcomes)} finished episode(s) of {args.episodes}")
         code = 130
     finally:
         codes = launcher.stop()
@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     summary = {
         "task": args.task, "variant": args.variant, "bag": str(bag), "episodes": [o.summary() for o in outcomes],
         "success_rate": (sum(o.success for o in outcomes) / len(outcomes)) if outcomes else 0.0,
-        "node_exit_codes": codes,
+        "node_exit_codes": codes, "interrupted": code == 130,
     }
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -132,11 +132,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"episode {o.episode_id} seed {o.seed}: {'SUCCESS' if o.success else 'failure'} "
                   f"({o.reason}, {o.steps} steps, {o.resamples} resamples, {o.reflections} reflections, "
                   f"{o.wall_s:.1f} s) stages: {stages}")
-        print(f"success {sum(o.success for o in outcomes)}/{len(outcomes)}; bag: {bag}")
+        cut = f" (interrupted: {len(outcomes)} of {args.episodes} episodes finished)" if code == 130 else ""
+        print(f"success {sum(o.success for o in outcomes)}/{len(outcomes)}{cut}; bag: {bag}")
     return code
 
 
-def _drive(args: argparse.Namespace, launcher: Any, say: Any, episode_seed: Any) -> list[Any]:
+def _drive(args: argparse.Namespace, launcher: Any, say: Any, episode_seed: Any, outcomes: list[Any]) -> None:
+    """Run the episodes through the graph, appending each outcome to `outcomes` as it ends."""
     import rclpy
 
     from physreflect_ros.nodes.episode_client import EpisodeClient
@@ -147,7 +149,6 @@ def _drive(args: argparse.Namespace, launcher: Any, say: Any, episode_seed: Any)
     alive = launcher.poll
     try:
         client.wait_for_graph(alive)
-        outcomes = []
         for e in range(args.episodes):
             seed = episode_seed(args.seed, args.task, e)
             say(f"[run] episode {e + 1}/{args.episodes} (task {args.task}, variant {args.variant}, seed {seed})")
@@ -157,7 +158,6 @@ def _drive(args: argparse.Namespace, launcher: Any, say: Any, episode_seed: Any)
         # let the recorder write the last messages before the graph stops
         end = time.monotonic() + 0.5
         client.spin_until(lambda: time.monotonic() > end, 5.0, "the last messages", alive)
-        return outcomes
     finally:
         client.destroy_node()
         rclpy.try_shutdown()
