@@ -96,6 +96,8 @@ class Launcher:
         self.log_dir = log_dir
         self.env = ros_env(domain_id)
         self.env["PYTHONUNBUFFERED"] = "1"
+        # the arm driver's camera renders offscreen: EGL unless the user chose a GL backend
+        self.env.setdefault("MUJOCO_GL", "egl")
         # nodes end themselves when this process is gone (nodes.common.run_node), so a launcher that is
         # SIGKILLed (a test timeout, an OOM kill) leaves no node running on its domain
         self.env[PARENT_PID_ENV] = str(os.getpid())

@@ -120,6 +120,13 @@ class ArmDriver(ArmEpisodeNode):
     # lifecycle ------------------------------------------------------------------------------------
     def setup(self) -> None:
         """Create publishers, subscriptions and timers (the MuJoCo model is built per episode)."""
+        from physreflect_ros.graph.readiness import camera_problem
+
+        if self.params["camera_rate_hz"] > 0:
+            # a policy server needs the frames: refuse now, by name, rather than hold every episode
+            why = camera_problem(self.task, int(self.params["camera_size"]), self.params["mjcf_path"] or None)
+            if why:
+                raise RuntimeError(why)
         import physreflect_ros.sim.env  # noqa: F401  (fail here, not at the first episode)
 
         self.pub_obs = advertise(self, ArmObservation, Topics.OBSERVATION, RELIABLE_QOS)
