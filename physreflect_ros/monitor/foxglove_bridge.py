@@ -5,6 +5,14 @@ bags carry) and `cdr` message encoding, so the raw DDS payload is forwarded as i
 decoding: Foxglove decodes it exactly as it decodes our MCAP bags. The monitor's aggregate is
 published as JSON on /physreflect/monitor/summary once a second. rclpy-free: the monitor node (or a
 test) calls `publish()`.
+
+Latched topics (EpisodeStatus is transient-local in ROS, so a late ROS subscriber learns the current
+episode) keep their last message here too: a Foxglove client that subscribes mid-episode gets it at
+once instead of waiting for the next event (the other subscribers of that channel see it again).
+
+Clients: foxglove-sdk's server speaks the `foxglove.sdk.v1` subprotocol only; Foxglove (app and
+web) and Lichtblick releases that offer it connect, while the default client of the older
+`@foxglove/ws-protocol` package (`foxglove.websocket.v1`) and the builds that use it get HTTP 400.
 """
 
 from __future__ import annotations
@@ -14,6 +22,7 @@ import math
 from typing import Any
 
 SUMMARY_TOPIC = "/physreflect/monitor/summary"
+LATCHED_TOPICS = frozenset({"/physreflect/episode_status"})
 DEFAULT_PORT = 8765
 HOST = "127.0.0.1"  # never bound to another interface: the graph's data stays on this machine
 
@@ -31,14 +40,30 @@ def _json_safe(x: Any) -> Any:
 class FoxgloveBridge:
     """A foxglove-sdk WebSocket server on 127.0.0.1 with one cdr channel per topic."""
 
-    def __init__(self, port: int = DEFAULT_PORT, *, name: str = "physreflect monitor") -> None:
+    def __init__(self, port: int = DEFAULT_PORT, *, name: str = "physreflect monitor",
+                 latched: frozenset[str] = LATCHED_TOPICS) -> None:
+        import threading
+
+        from foxglove.websocket import ServerListener
+
         import foxglove
         from physreflect_ros.bag.typestore import typestore
 
         self._fg = foxglove
         self.store = typestore()
         self.context = foxglove.Context()
-        self.server: Any = foxglove.start_server(name=name, host=HOST, port=port, context=self.context)
+        self.latched = latched
+        self._last: dict[str, tuple[str, bytes, int]] = {}  # latched topic -> (type, payload, log time)
+        self._lock = threading.Lock()
+        self.replayed = 0
+        bridge = self
+
+        class _OnSubscribe(ServerListener):
+            def on_subscribe(self, client: Any, channel: Any) -> None:
+                bridge._replay(str(channel.topic))
+
+        self.server: Any = foxglove.start_server(name=name, host=HOST, port=port, context=self.context,
+                                                 server_listener=_OnSubscribe())
         self.channels: dict[str, Any] = {}
         self.published = 0
         self._summary = foxglove.Channel(
@@ -66,9 +91,19 @@ class FoxgloveBridge:
         return ch
 
     def publish(self, topic: str, typename: str, data: bytes, log_time_ns: int) -> None:
-        """Forward one CDR-serialized message."""
+        """Forward one CDR-serialized message (kept, on a latched topic, for clients that subscribe later)."""
+        if topic in self.latched:
+            with self._lock:
+                self._last[topic] = (typename, bytes(data), int(log_time_ns))
         self.add_topic(topic, typename).log(data, log_time=int(log_time_ns))
         self.published += 1
+
+    def _replay(self, topic: str) -> None:
+        with self._lock:
+            last = self._last.get(topic)
+        if last is not None:
+            self.add_topic(topic, last[0]).log(last[1], log_time=last[2])
+            self.replayed += 1
 
     def publish_summary(self, summary: dict[str, Any], log_time_ns: int) -> None:
         """Publish the monitor's aggregate (without per-step rows) as JSON."""

@@ -188,3 +188,44 @@ def test_monitor_cli_forwards_live_ros_topics_to_foxglove(ros_environ: dict[str,
     assert proc.returncode == 0, err[-2000:]
     summary = json.loads(out)
     assert summary["topics"]["/physreflect/transition"]["count"] >= 1
+
+
+def test_a_client_that_joins_mid_episode_gets_the_latched_status_at_once() -> None:
+    status_t = "physreflect_msgs/msg/EpisodeStatus"
+    topic = "/physreflect/episode_status"
+    plain = {"episode_id": 4, "event": 1, "seed": 9, "task": "drawer_cycle", "variant": "full", "step_id": 37,
+             "stage_names": ["open", "place", "close"], "stages_done": [True, False, False], "stage_index": 1,
+             "driver_state": "running"}
+    data = bytes(STORE.serialize_cdr(to_rosbags(plain, status_t, STORE), status_t))
+    bridge = FoxgloveBridge(port=0)
+    try:
+        bridge.publish(topic, status_t, data, 7_000)  # the episode's last event, before anyone connected
+        client = FoxgloveClient(bridge.url)
+        try:
+            client.wait_channels([topic])
+            client.subscribe([topic])
+            got = client.next_message(5.0)  # nothing else is published: only the replay can arrive
+            assert got is not None, "no EpisodeStatus for a client that joined after the last event"
+            assert got[0] == topic and got[1] == 7_000
+            decoded = from_rosbags(STORE.deserialize_cdr(got[2], status_t), STORE)
+            assert decoded["episode_id"] == 4 and decoded["step_id"] == 37 and decoded["variant"] == "full"
+            assert bridge.replayed == 1
+        finally:
+            client.close()
+    finally:
+        bridge.close()
+
+
+def test_the_server_names_the_subprotocol_it_speaks() -> None:
+    # foxglove-sdk accepts foxglove.sdk.v1 only; the docs say which clients connect
+    from websockets.exceptions import InvalidStatus
+
+    bridge = FoxgloveBridge(port=0)
+    try:
+        with pytest.raises(InvalidStatus, match="400"), connect(bridge.url, subprotocols=["foxglove.websocket.v1"],
+                                                                 open_timeout=5):  # type: ignore[list-item]
+            pass
+        doc = (Path(__file__).resolve().parents[2] / "foxglove/README.md").read_text()
+        assert "foxglove.sdk.v1" in doc and "foxglove.websocket.v1" in doc
+    finally:
+        bridge.close()
