@@ -178,3 +178,21 @@ def test_the_declared_pipeline_parses_and_covers_every_committed_artifact() -> N
             if p.name == "README.md":
                 continue
             assert str(p.relative_to(ROOT)) in written, f"{p} is committed but no stage of {spec.DEFAULT_SPEC} makes it"
+
+
+def test_a_rebuilt_checkpoint_is_judged_by_what_it_computes_with(tmp_path: Path) -> None:
+    import torch
+
+    from physreflect_ros.pipeline.compare import checkpoint_differences
+
+    src = ROOT / "models/full/checkpoint.pt"
+    ck = torch.load(src, weights_only=True)
+    ck["metrics"]["wall_s"] = {"train": 1.0}  # how long it took is not the model
+    torch.save(ck, tmp_path / "same.pt")
+    assert checkpoint_differences(src, tmp_path / "same.pt") == []
+    name = next(iter(ck["forward_state"]))
+    ck["forward_state"][name] = ck["forward_state"][name].clone()
+    ck["forward_state"][name].view(-1)[0] += 1e-7  # one weight, one ulp-ish: a different model
+    ck["tau_e"] = float(ck["tau_e"]) * 2
+    torch.save(ck, tmp_path / "other.pt")
+    assert checkpoint_differences(src, tmp_path / "other.pt") == [f"forward_state.{name}", "tau_e"]

@@ -13,6 +13,7 @@ outputs in place (eval and train phase1 resume their own work).
   physreflect reproduce                      # run the stale ones
   physreflect reproduce --only eval_main     # one stage (and what it must restore)
   physreflect reproduce --check              # exit 1 when a committed model or result is stale
+  physreflect reproduce --compare /tmp/clone # are another clone's rebuilt checkpoints these ones?
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--dry-run", action="store_true", help="print the plan, run nothing")
     p.add_argument("--check", action="store_true",
                    help="run nothing; exit 1 if any committed model or result is stale (what CI's test checks)")
+    p.add_argument("--compare", type=Path, default=None, metavar="ROOT",
+                   help="run nothing; compare the checkpoints under ROOT (a clone that ran reproduce) with this "
+                        "repository's: weights, normalization, W_a and thresholds must be bit-identical")
     p.add_argument("--only", default="", metavar="STAGE[,STAGE]", help="run only these stages (if stale, or forced)")
     p.add_argument("--force", default="", metavar="STAGE[,STAGE]|all", help="run these stages even if up to date")
     p.add_argument("--pipeline", type=Path, default=None, help="pipeline file (default params/pipeline.yaml)")
@@ -57,6 +61,19 @@ def run_reproduce(args: argparse.Namespace) -> int:
     try:
         pipe = spec.load(root / (args.pipeline or spec.DEFAULT_SPEC))
         every = [s.name for s in pipe.stages]
+        if args.compare is not None:
+            from physreflect_ros.pipeline.compare import compare_trees
+
+            ckpts = [f"{o}/checkpoint.pt" if not o.endswith(".pt") and not o.endswith(".npz") else o
+                     for s in pipe.stages for o in s.outs if o.startswith("models/") and not o.endswith(".npz")]
+            ckpts = [c for c in ckpts if (root / c).is_file() or (args.compare / c).is_file()]
+            ckpts += [str(p.relative_to(root)) for p in sorted((root / "models").glob("*/*.pt"))
+                      if str(p.relative_to(root)) not in ckpts]
+            diffs = compare_trees(root, args.compare, ckpts)
+            for rel, d in diffs.items():
+                print(f"{rel}: " + ("identical (weights, normalization, W_a, thresholds, configs)" if not d
+                                    else "DIFFERS in " + ", ".join(d[:8]) + (" ..." if len(d) > 8 else "")))
+            return 0 if not any(diffs.values()) else 1
         if args.check:
             problems = check_committed(pipe, read_lock(root / lock_path), root)
             for line in problems:
