@@ -59,10 +59,7 @@ def checkpoint_differences(committed: Path, rebuilt: Path) -> list[str]:
 
     a = torch.load(committed, map_location="cpu", weights_only=True)
     b = torch.load(rebuilt, map_location="cpu", weights_only=True)
-    defaults = {f.name: (f.default if f.default is not dataclasses.MISSING else f.default_factory())  # type: ignore[misc]
-                for f in dataclasses.fields(Phase1Config)
-                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
-    defaults = {k: list(v) if isinstance(v, tuple) else v for k, v in defaults.items()}
+    defaults = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(Phase1Config()).items()}
     out: list[str] = []
     _walk(a, b, "", out, defaults)
     return out
