@@ -55,6 +55,22 @@ def register(subparsers: Any) -> None:
                         "both = rclpy, then static, in one run")
     g.add_argument("--json", action="store_true", help="print JSON")
     g.set_defaults(func=run_graph_bench)
+    so = sub.add_parser("soak", help="episodes through one graph for N episodes or T minutes: hangs, losses, "
+                                     "RSS growth per node", description=run_soak_bench.__doc__)
+    so.add_argument("--task", default="table_busy", help="task (default table_busy)")
+    so.add_argument("--variant", default="full", help="variant (default full)")
+    so.add_argument("--models", type=Path, default=Path("models"), help="checkpoint folder")
+    so.add_argument("--episodes", type=int, default=200, help="episodes (default 200; 0 = until --minutes)")
+    so.add_argument("--minutes", type=float, default=0.0, help="stop after this long (0 = after --episodes)")
+    so.add_argument("--max-steps", type=int, default=25, help="decision steps per episode (default 25)")
+    so.add_argument("--seed", type=int, default=4000, help="base seed (default 4000)")
+    so.add_argument("--hang-s", type=float, default=120.0,
+                    help="an episode that has not ended after this long is a hang (default 120)")
+    so.add_argument("--warmup", type=int, default=5, help="episodes before the first memory sample (default 5)")
+    so.add_argument("--sample-every", type=int, default=10, help="episodes between memory samples (default 10)")
+    so.add_argument("--bag", type=Path, default=None, help="keep the recording here (default: a temporary folder)")
+    so.add_argument("--json", action="store_true", help="print JSON")
+    so.set_defaults(func=run_soak_bench)
     en = sub.add_parser("energy", help="E_feas scoring latency (K candidates x H steps)",
                         description=energy_bench.__doc__)
     energy_bench.add_arguments(en)
@@ -274,6 +290,84 @@ def run_parallel_bench(args: argparse.Namespace) -> int:
               f"{cpus} CPUs) {doc['ray_wall_s']} s, ratio {doc['ratio_ray_to_local']}; records identical "
               f"(timing fields aside): {'yes' if not differ else f'no, {len(differ)} differ'}")
     return 0 if not differ else 1
+
+
+def run_soak_bench(args: argparse.Namespace) -> int:
+    """Run episodes through one recorded graph until --episodes or --minutes, and print the episodes
+    run, the hangs (an episode without an end after --hang-s, with the last status seen), the
+    messages recorded and lost per topic, and each node's RSS after the warm-up and at the end with
+    its growth per hour (least-squares slope over the samples)."""
+    import shutil
+    import sys
+
+    import rclpy
+    from physreflect_msgs.msg import EpisodeCommand
+
+    from physreflect_ros.bag.reader import read_metadata
+    from physreflect_ros.bag.writer import COUNTS_KEY
+    from physreflect_ros.graph.episode import episode_seed
+    from physreflect_ros.graph.launcher import Launcher
+    from physreflect_ros.graph.soak import SoakLog, format_soak
+    from physreflect_ros.graph.specs import graph_specs
+    from physreflect_ros.nodes.common import stamp_now
+    from physreflect_ros.nodes.episode_client import EpisodeClient, GraphTimeout
+
+    if args.episodes < 0 or args.minutes < 0 or (args.episodes == 0 and args.minutes == 0) or args.hang_s <= 0:
+        print("error: give --episodes N (>= 1) or --minutes T (> 0), and --hang-s > 0", file=sys.stderr)
+        return 2
+    tmp = None if args.bag is not None else Path(tempfile.mkdtemp(prefix="physreflect_soak_"))
+    bag = args.bag or Path(tmp or ".") / "bag"
+    logs = bag.with_name(bag.name + ".logs")
+    launcher = Launcher(graph_specs(task=args.task, variant=args.variant, models_dir=args.models, bag_path=bag),
+                        log_dir=logs)
+    log = SoakLog()
+    limit_s = args.minutes * 60 if args.minutes else float("inf")
+    launcher.start()
+    t0 = time.monotonic()
+    hung_in_a_row = 0
+    try:
+        rclpy.init(domain_id=launcher.domain_id)
+        client = EpisodeClient("soak_client")
+        client.wait_for_graph(launcher.poll)
+        t0 = time.monotonic()
+        e = 0
+        while (args.episodes == 0 or e < args.episodes) and time.monotonic() - t0 < limit_s:
+            e += 1
+            try:
+                o = client.run_episode(e, episode_seed(args.seed, args.task, e - 1), task=args.task,
+                                       max_steps=args.max_steps, timeout_s=args.hang_s, alive=launcher.poll)
+                log.episode(o.success)
+                hung_in_a_row = 0
+            except GraphTimeout as exc:
+                if not launcher.poll():
+                    raise
+                log.hang(e, args.hang_s, str(exc).rsplit("last status: ", 1)[-1])
+                stop = EpisodeCommand(command=EpisodeCommand.COMMAND_STOP, episode_id=e)
+                stop.header.stamp = stamp_now(client)
+                client.pub.publish(stop)
+                hung_in_a_row += 1
+                if hung_in_a_row >= 3:
+                    print("[soak] three hangs in a row: stopping", file=sys.stderr)
+                    break
+            if e == args.warmup or (e > args.warmup and (e - args.warmup) % args.sample_every == 0):
+                log.sample(time.monotonic() - t0, launcher.rss_mb())
+            if e % 10 == 0:
+                print(f"[soak] {e} episodes, {len(log.hangs)} hangs, {time.monotonic() - t0:.0f} s", file=sys.stderr)
+        log.sample(time.monotonic() - t0, launcher.rss_mb())
+        client.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+        launcher.stop()
+    wall = time.monotonic() - t0
+    meta = read_metadata(bag) or {}
+    counts = json.loads((meta.get("custom_data") or {}).get(COUNTS_KEY, "{}"))
+    summary = log.summary(wall, counts)
+    summary.update({"task": args.task, "variant": args.variant, "max_steps": args.max_steps, "hang_s": args.hang_s,
+                    "bag": None if tmp else str(bag)})
+    if tmp is not None:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(json.dumps(summary, indent=2) if args.json else format_soak(summary))
+    return 0 if not summary["hangs"] and not summary["lost"] else 1
 
 
 def run_graph_bench(args: argparse.Namespace) -> int:

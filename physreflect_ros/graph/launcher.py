@@ -166,6 +166,17 @@ class Launcher:
 
         return self._per_node(vmhwm)
 
+    def rss_mb(self) -> dict[str, float | None]:
+        """Resident memory now (VmRSS) of each live node process, MiB."""
+
+        def vmrss(pid: int) -> float | None:
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+            return None
+
+        return self._per_node(vmrss)
+
     def cpu_seconds(self) -> dict[str, float | None]:
         """CPU time (user + system) each live node process has used so far, s."""
         tick = os.sysconf("SC_CLK_TCK")
