@@ -3,8 +3,11 @@
 Samples step t once it has s_t (physreflect/state) and, in variants that reflect, the Transition of
 step t-1 (which carries the guidance token the reflector issued, so l (+) g and the sampling
 adjustments are in force before the next sample); variants without reflection sample on s_t
-alone. It samples again on every ResampleRequest, and never for a terminal state. Each attempt's seed is a function of
-(episode seed, step, attempt), so the graph samples what the in-process runner samples.
+alone. That wait is bounded: when s_t has been here for TRANSITION_WAIT_S without the Transition of
+step t-1 (a reflector that matched late and lost it, or is gone), the sampler says so by name and
+samples s_t without that step's guidance, so a lost message never holds the arm for good. It
+samples again on every ResampleRequest, and never for a terminal state. Each attempt's seed is a
+function of (episode seed, step, attempt), so the graph samples what the in-process runner samples.
 
 Policy servers (policy_backend openvla, openvla_oft, http; physreflect_ros/policies/remote): the
 sampler subscribes to the camera topics the backend needs (best effort), waits for a frame taken
@@ -52,6 +55,8 @@ from physreflect_ros.policies.remote.config import BACKENDS, HTTP_ENCODINGS, HTT
 DIAGNOSTICS_TOPIC = "diagnostics"  # the ROS convention (/diagnostics without a namespace)
 IMAGE_TOPICS = {"overhead": Topics.IMAGE_OVERHEAD, "wrist": Topics.IMAGE_WRIST}
 WAIT_REPORT_S = 1.0  # a wait for a camera frame longer than this (s; the driver's default watchdog) is reported
+# reflecting variants: how long s_t may wait for step t-1's Transition (the reflector answers in ~10 ms)
+TRANSITION_WAIT_S = 5.0
 
 REMOTE_PARAMS = (
     Param("policy_backend", "builtin", "policy backend: builtin = the checkpoint's policy; openvla, openvla_oft, "
@@ -147,6 +152,9 @@ class PolicySampler(DecisionNode):
         self._image_problem = ""
         self._waiting_since = 0.0
         self._last_error = ""
+        self._ahead_since: float | None = None  # when s_{t+1} arrived while step t's Transition is awaited
+        self.transitions_skipped = 0
+        self.create_timer(0.25, self._check_transition_wait)
         if self.remote is None:
             return
         for key in self.remote.image_keys:
@@ -181,6 +189,7 @@ class PolicySampler(DecisionNode):
         self.next_step = 0
         self.sampled = set()
         self._waiting, self._failed = None, None
+        self._ahead_since = None
         self._try_sample()
 
     def _on_state(self, msg: AbstractState) -> None:
@@ -208,6 +217,31 @@ class PolicySampler(DecisionNode):
             self.states.pop((msg.episode_id, self.next_step), None)
             self.state_stamps.pop((msg.episode_id, self.next_step), None)
             self.next_step = int(msg.step_id)
+        elif ahead and self._ahead_since is None:
+            self._ahead_since = time.monotonic()
+        self._try_sample()
+
+    def _check_transition_wait(self) -> None:
+        """Sample s_{t+1} without step t's guidance once its Transition is TRANSITION_WAIT_S late (named)."""
+        if self._ahead_since is None or self.episode_id is None or not self.controller.variant.reflection:
+            return
+        waited = time.monotonic() - self._ahead_since
+        if waited < TRANSITION_WAIT_S:
+            return
+        step = self.next_step
+        later = sorted(k[1] for k in self.states if k[0] == self.episode_id and k[1] > step)
+        if not later:
+            self._ahead_since = None
+            return
+        self.transitions_skipped += 1
+        self._reject("transition", f"none for step {step} of episode {self.episode_id} after {waited:.1f} s, "
+                     f"though the state of step {later[0]} is here: sampling it without step {step}'s guidance "
+                     f"(is the reflector running, and matched on {Topics.TRANSITION}?)")
+        self.controller.after_step(False, None)
+        self.states.pop((self.episode_id, step), None)
+        self.state_stamps.pop((self.episode_id, step), None)
+        self.next_step = later[0]
+        self._ahead_since = time.monotonic() if len(later) > 1 else None
         self._try_sample()
 
     def _on_transition(self, msg: Transition) -> None:
@@ -227,6 +261,8 @@ class PolicySampler(DecisionNode):
         self.states.pop((msg.episode_id, self.next_step), None)
         self.state_stamps.pop((msg.episode_id, self.next_step), None)
         self.next_step += 1
+        later = any(k[0] == self.episode_id and k[1] > self.next_step for k in self.states)
+        self._ahead_since = time.monotonic() if later else None
         if not msg.done:
             self._try_sample()
 
