@@ -94,16 +94,28 @@ class EpisodeClient(Node):
         return (f"episode {s.episode_id} event {s.event} step {s.step_id} stage {s.stage_index} "
                 f"driver '{s.driver_state}' reason '{s.termination_reason}'")
 
+    # what each node of the loop shows on the graph once it is up: (topic, role, who provides it)
+    PEERS: tuple[tuple[str, str, str], ...] = (
+        (Topics.EPISODE_COMMAND, "subscriber", "arm_driver (or trajectory_bridge)"),
+        (Topics.EPISODE_STATUS, "publisher", "arm_driver (or trajectory_bridge)"),
+        (Topics.STATE, "publisher", "perception_state"),
+        (Topics.CANDIDATES, "publisher", "policy_sampler"),
+        (Topics.ACTION, "publisher", "feasibility_scorer"),
+        (Topics.TRANSITION, "publisher", "reflector"),
+    )
+
+    def missing_peers(self) -> list[str]:
+        """The nodes of the loop not yet seen on the graph, each with the topic that shows it."""
+        out = []
+        for topic, role, who in self.PEERS:
+            n = self.count_subscribers(topic) if role == "subscriber" else self.count_publishers(topic)
+            if n < 1:
+                out.append(f"{who} (no {role} on {topic})")
+        return out
+
     def graph_ready(self) -> bool:
         """Every node of the loop is up: the driver and the recorder listen, the decision nodes publish."""
-        return (
-            self.count_subscribers(Topics.EPISODE_COMMAND) >= 1
-            and self.count_publishers(Topics.CANDIDATES) >= 1
-            and self.count_publishers(Topics.ACTION) >= 1
-            and self.count_publishers(Topics.TRANSITION) >= 1
-            and self.count_publishers(Topics.STATE) >= 1
-            and self.count_publishers(Topics.EPISODE_STATUS) >= 1
-        )
+        return not self.missing_peers()
 
     def recorder_ready(self, name: str = "recorder") -> bool:
         """The recorder node subscribes to the loop's topics (checked by node name, so another
@@ -117,7 +129,11 @@ class EpisodeClient(Node):
                        settle_s: float = 1.0) -> None:
         """Wait until every node is up and the recorder subscribes, then let discovery between the
         other processes settle (they match each other a little after we see them)."""
-        self.spin_until(self.graph_ready, timeout_s, "every node of the graph to come up", alive)
+        try:
+            self.spin_until(self.graph_ready, timeout_s, "every node of the graph to come up", alive)
+        except GraphTimeout as exc:
+            msg = f"{exc}; missing: {', '.join(self.missing_peers()) or 'none (they came up just now)'}"
+            raise GraphTimeout(msg) from None
         self.spin_until(self.recorder_ready, 30.0, "the recorder to subscribe", alive)
         end = time.monotonic() + settle_s
         self.spin_until(lambda: time.monotonic() > end, settle_s + 5.0, "discovery to settle", alive)

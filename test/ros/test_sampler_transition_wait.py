@@ -71,3 +71,27 @@ def test_a_lost_transition_delays_the_next_sample_by_a_bound_not_for_ever(tiny_m
         sampler.destroy_node()
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def test_a_graph_that_does_not_come_up_names_the_missing_nodes() -> None:
+    import pytest
+
+    from physreflect_ros.nodes.episode_client import EpisodeClient, GraphTimeout
+
+    rclpy.init(domain_id=pick_domain_id(os.getpid() + 411))
+    client = EpisodeClient("lonely_client")
+    node = rclpy.create_node("half_a_graph")
+    # only a perception_state stand-in is up
+    pub = node.create_publisher(AbstractState, Topics.STATE, RELIABLE_QOS)
+    try:
+        with pytest.raises(GraphTimeout) as err:
+            client.wait_for_graph(timeout_s=2.0)
+        msg = str(err.value)
+        assert "policy_sampler (no publisher on physreflect/candidates)" in msg
+        assert "arm_driver (or trajectory_bridge) (no subscriber on physreflect/episode_command)" in msg
+        assert "perception_state" not in msg.split("missing:")[1]
+    finally:
+        node.destroy_publisher(pub)
+        node.destroy_node()
+        client.destroy_node()
+        rclpy.try_shutdown()
