@@ -3,6 +3,8 @@ arm_driver:
   ros__parameters:
     # task of the episodes (an EpisodeCommand may name another) (one of: table_busy, drawer_cycle, lid_open, shelf_insert, part_assembly)
     task: "drawer_cycle"
+    # the decision nodes' variant, reported in EpisodeStatus.variant (physreflect run/launch set it; '' = not known here)
+    variant: ""
     # disturbance level: none, mild, strong, mild_noise, strong_noise, push (one of: none, mild, strong, mild_noise, strong_noise, push)
     disturbances: "none"
     # another arm MJCF (same naming contract as sim/assets/panda_arm.xml); '' = ours

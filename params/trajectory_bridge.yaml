@@ -7,6 +7,8 @@ trajectory_bridge:
     episode_manager: "bridge"
     # task of bridge-managed episodes (an EpisodeCommand may name another) (one of: table_busy, drawer_cycle, lid_open, shelf_insert, part_assembly)
     task: "drawer_cycle"
+    # the decision nodes' variant, reported in EpisodeStatus.variant (physreflect run/launch set it; '' = not known here)
+    variant: ""
     # instruction of bridge-managed episodes; '' = the task's template for the seed
     instruction: ""
     # JointTrajectory command topic (ros2_control JTC topic interface)

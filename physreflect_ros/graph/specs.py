@@ -53,6 +53,15 @@ def graph_specs(
     elif mode == "sim":
         names.insert(names.index("arm_driver") + 1, "trajectory_bridge")
     pdir = params_dir or default_params_dir()
+    if not variant:  # what the decision nodes will run, so the driver's EpisodeStatus can say it
+        from physreflect_ros.graph.params import read_node_params
+
+        files = [f for f in [pdir / "policy_sampler.yaml", *extra_params_files] if Path(f).is_file()]
+        ps = read_node_params(files, ["policy_sampler"]).values["policy_sampler"]
+        ps.update((overrides or {}).get("policy_sampler", {}))
+        shown = str(ps.get("variant", ""))
+    else:
+        shown = variant
     specs = []
     for name in names:
         if name == "recorder" and not record:
@@ -60,6 +69,8 @@ def graph_specs(
         files = [pdir / f"{name}.yaml"] if (pdir / f"{name}.yaml").is_file() else []
         files += list(extra_params_files)
         params: dict[str, Any] = {}
+        if name in ("arm_driver", "trajectory_bridge") and shown:
+            params["variant"] = shown
         if name == "arm_driver":
             if task:
                 params["task"] = task

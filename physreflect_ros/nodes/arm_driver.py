@@ -79,6 +79,8 @@ _TIME_TOL_S = 2e-3  # how far a point's time_from_start may be off the 0.1 s con
 PARAMS = (
     Param("task", "drawer_cycle", "task of the episodes (an EpisodeCommand may name another)",
           choices=("table_busy", "drawer_cycle", "lid_open", "shelf_insert", "part_assembly")),
+    Param("variant", "", "the decision nodes' variant, reported in EpisodeStatus.variant (physreflect run/launch "
+          "set it; '' = not known here)"),
     Param("disturbances", "none", f"disturbance level: {', '.join(LEVEL_NAMES)}", choices=LEVEL_NAMES),
     Param("mjcf_path", "", "another arm MJCF (same naming contract as sim/assets/panda_arm.xml); '' = ours"),
     Param("watchdog_timeout_s", 1.0, "hold position when no valid command arrives for this long (s)",

@@ -73,6 +73,7 @@ class ArmEpisodeNode(ManagedNode):
         s = EpisodeStatus()
         s.header.stamp = stamp_now(self)
         s.episode_id, s.event, s.seed, s.task = self.episode_id or 0, event, self.seed, self.task
+        s.variant = str(self.params.get("variant", ""))
         s.step_id = self.expected_step
         s.done = not self.active
         s.termination_reason = reason

@@ -87,6 +87,8 @@ PARAMS = (
           choices=("bridge", "external")),
     Param("task", "drawer_cycle", "task of bridge-managed episodes (an EpisodeCommand may name another)",
           choices=TASK_NAMES),
+    Param("variant", "", "the decision nodes' variant, reported in EpisodeStatus.variant (physreflect run/launch "
+          "set it; '' = not known here)"),
     Param("instruction", "", "instruction of bridge-managed episodes; '' = the task's template for the seed"),
     Param("trajectory_topic", TRAJECTORY_TOPIC, "JointTrajectory command topic (ros2_control JTC topic interface)"),
     Param("cartesian_topic", CARTESIAN_TOPIC, "PoseStamped tcp target topic (command_mode cartesian)"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -87,3 +88,18 @@ def test_bad_policy_and_duplicate_names_are_refused(tmp_path: Path) -> None:
         Launcher([NodeSpec("a", "m")], log_dir=tmp_path, on_death="explode")
     with pytest.raises(LaunchError, match="unique"):
         Launcher([NodeSpec("a", "m"), NodeSpec("a", "m")], log_dir=tmp_path)
+
+
+def test_the_driver_is_told_which_variant_the_decision_nodes_run(tmp_path: Path) -> None:
+    from physreflect_ros.graph.specs import graph_specs
+
+    def shown(**kw: Any) -> dict[str, str]:
+        return {s.name: str(s.parameters.get("variant", "")) for s in graph_specs(bag_path=tmp_path / "b", **kw)
+                if s.name in ("arm_driver", "trajectory_bridge", "policy_sampler")}
+
+    assert shown(variant="no_reflection") == {"arm_driver": "no_reflection", "policy_sampler": "no_reflection"}
+    # not given: what params/policy_sampler.yaml (then --params files) makes the decision nodes run
+    assert shown()["arm_driver"] == "full"
+    mine = tmp_path / "mine.yaml"
+    mine.write_text("policy_sampler:\n  ros__parameters:\n    variant: base\n")
+    assert shown(extra_params_files=[mine], bridge="sim")["trajectory_bridge"] == "base"

@@ -194,6 +194,7 @@ def test_kill_policy_node_driver_holds_within_watchdog_and_launcher_reports(tiny
             return s is not None and s.driver_state.startswith("holding")
         g.client.spin_until(holding, watchdog + 3.0, "the driver to hold position")
         held_after = time.monotonic() - killed
+        assert g.client.status[1].variant == "full"  # the driver says which variant runs
         g.launcher.poll()
         deaths = list(g.launcher.deaths)
     assert held_after <= watchdog + 1.5, f"driver held after {held_after:.2f} s (watchdog {watchdog} s)"
