@@ -1,6 +1,8 @@
 # Phase I training (Algorithm 1, stages a-c) for `physreflect train phase1 --config params/train.yaml`.
-# Keys are Phase1Config fields (physreflect_ros/core/training.py); the -CT ablation is the same file
-# with --ct (lambda_cyc = 0). Reproduction commands and wall times: models/README.md.
+# Keys are Phase1Config fields (physreflect_ros/core/phase1_config.py); the -CT ablation is the same file
+# with --ct (lambda_cyc = 0). Reproduction commands and wall times: models/README.md. Options measured
+# and not adopted (lr_decay, policy_gripper_head, policy_task_balance, policy_tasks) were retired to
+# docs/experiments.md ("2026-12-18: retired Phase I options").
 phase1:
   seed: 0
   horizon: 8                  # H of the policy's segments and of E_feas
@@ -17,7 +19,6 @@ phase1:
   # 58.7% with it vs 50.0% without at 40 epochs, but 28.7% vs 42.0% at 20; policies from different
   # data or random streams spread as much (19-59%), so this is one draw, not an established gain
   policy_ema: 0.999
-  lr_decay: none              # (a), (b) constant lr; "cosine" lowered the policy NLL (-2.78 vs -2.70 at stage a's end) but not closed-loop success
   align_steps_per_epoch: 100
   align_batch_size: 32
   align_samples_per_component: 2
@@ -42,25 +43,15 @@ phase1:
   policy_fine_fields: [obj0.rel_ee.x, obj0.rel_ee.y, obj0.rel_ee.z, obj0.rel_goal.x, obj0.rel_goal.y, obj0.rel_goal.z,
                        obj1.rel_ee.x, obj1.rel_ee.y, obj1.rel_ee.z, obj1.rel_goal.x, obj1.rel_goal.y, obj1.rel_goal.z]
   policy_fine_scale: 0.02
-  # gaussian: the gripper is one more Gaussian dim of the segment. bernoulli (an open/closed event
-  # per step; tried before policy_end_padding) raised base success (62.4% vs 57.6%,
-  # results/main_bernoulli, models/README.md) but made argmin-E_feas selection pick segments that start with a still
-  # step (-R 7.6%, full 14.2%); models/README.md, "Tried and not adopted"
-  policy_gripper_head: gaussian
   # four of the five tasks end on the gripper's release, in the last recorded step: with only full
   # 8-step segments the policy never trained one that starts at the release (P(open) 0-3% at the
   # expert's shelf release state). hold: a segment starts at every step, padded past the end with a
-  # hold (zero motion, last gripper command); models/README.md
+  # hold (zero motion, last gripper command); docs/experiments.md, 2026-12-16
   policy_end_padding: hold
-  # none: the policy's segments drawn uniformly, so each task weighs its share of the data. task:
-  # each task equally often; it fit every task's expert motion but starved the two long ones
-  # (drawer_cycle 1-6%, lid_open 13-24% on development episodes); models/README.md
-  policy_task_balance: none
   # a DAgger round from a trained policy: init_from a checkpoint.pt (policy, F, G and normalization;
-  # other network shapes are refused) and, with policy_tasks, train the policy on those tasks'
-  # segments only; measured and not adopted (models/README.md, "Where these checkpoints stand")
+  # other network shapes are refused). Eight fine-tunes of these checkpoints were measured and not
+  # adopted (docs/experiments.md, 2026-12-17, "where these checkpoints stand")
   init_from: ""               # "" = a fresh init
-  policy_tasks: []            # [] = every task
   tau_e_quantile: 0.95        # tau_E = 95% quantile of held-out executed expert segment energies
   tau_delta_quantile: 0.95    # tau_delta = 95% quantile of held-out one-step discrepancy norms
   tau_delta_scale: delta_std  # discrepancies divided per dim by the state-delta std (normalized units)

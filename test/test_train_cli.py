@@ -156,12 +156,15 @@ def test_phase1_set_overrides_a_config_key_and_names_bad_ones(
     root = trained.parent
     args = ["train", "phase1", "--mix", str(root / "mix"), "--hq", str(root / "hq"),
             "--config", str(root / "tiny.yaml"), "--threads", "1", "--no-progress", "--no-eval-set"]
-    out = tmp_path / "bern"
-    assert main([*args, "--out", str(out), "--set", "policy_gripper_head=bernoulli", "--set", "epochs_refine=0"]) == 0
+    out = tmp_path / "fine"
+    assert main([*args, "--out", str(out), "--set", "policy_fine_scale=0.05", "--set", "epochs_refine=0"]) == 0
     b = load_checkpoint(out / "checkpoint.pt", STATE_SPEC)
-    assert b.policy_config.gripper_head == "bernoulli" and b.config["epochs_refine"] == 0
+    assert b.policy_config.fine_scale == 0.05 and b.config["epochs_refine"] == 0
     assert b.config["epochs_joint"] == 1  # the --config file still applies
     capsys.readouterr()
+    # a retired option is refused by name at any value but the one the code always uses
+    assert main([*args, "--out", str(tmp_path / "bern"), "--set", "policy_gripper_head=bernoulli"]) != 0
+    assert "Phase1Config.policy_gripper_head = 'bernoulli' was retired" in capsys.readouterr().err
     assert main([*args, "--out", str(tmp_path / "x"), "--set", "epochs_joint"]) != 0
     assert "--set expects KEY=VALUE, got 'epochs_joint'" in capsys.readouterr().err
     assert main([*args, "--out", str(tmp_path / "y"), "--set", "no_such_key=1"]) != 0

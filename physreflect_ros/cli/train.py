@@ -58,7 +58,7 @@ def register(subparsers: Any) -> None:
     ph.add_argument("--ct", action="store_true", help="train the -CT ablation (lambda_cyc = 0)")
     ph.add_argument("--seed", type=int, default=None, help="override the config's seed")
     ph.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="override one Phase1Config key (VALUE read as YAML), e.g. --set policy_gripper_head=bernoulli;"
+                    help="override one Phase1Config key (VALUE read as YAML), e.g. --set policy_ema=0;"
                          " repeatable, applied after --config and before --ct/--seed")
     ph.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     ph.add_argument("--no-eval-set", action="store_true", help="do not build OUT/eval_set.npz")

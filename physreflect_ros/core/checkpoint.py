@@ -1,7 +1,9 @@
 """Checkpoint bundle: policy, F, G, configs, StateSpec, normalization, thresholds, variant, metrics.
 
 The file holds only tensors and plain containers/strings/numbers, so torch.load(weights_only=True)
-reads it; loading refuses a checkpoint whose state layout differs from the caller's StateSpec.
+reads it; loading refuses a checkpoint whose state layout differs from the caller's StateSpec, and one
+whose stored Phase1Config sets a retired option to a value this code can no longer train (at the value
+the code now always uses, the key is dropped: core/phase1_config.py, RETIRED).
 """
 
 from __future__ import annotations
@@ -15,9 +17,10 @@ from typing import Any
 import torch
 
 from physreflect_ros.core.calibration import TauDelta
-from physreflect_ros.core.errors import CheckpointError
+from physreflect_ros.core.errors import CheckpointError, ConfigError
 from physreflect_ros.core.models import ForwardModel, InverseModel, ModelConfig
 from physreflect_ros.core.normalization import NormStats
+from physreflect_ros.core.phase1_config import drop_retired
 from physreflect_ros.core.state_spec import StateSpec, StateSpecError
 
 FORMAT = "physreflect_ros.checkpoint"
@@ -121,7 +124,7 @@ def save_checkpoint(path: str | Path, bundle: CheckpointBundle) -> Path:
 def load_checkpoint(
     path: str | Path, expected_spec: StateSpec | None = None, *, expected_variant: str | None = None
 ) -> CheckpointBundle:
-    """Read a bundle; refuses a different state layout or training variant with CheckpointError."""
+    """Read a bundle; CheckpointError for a different state layout or variant, or a retired option's other value."""
     from physreflect_ros.policies.builtin import PolicyConfig
 
     p = Path(path)
@@ -150,6 +153,10 @@ def load_checkpoint(
     if expected_variant is not None and data["variant"] != expected_variant:
         msg = f"refusing {p}: expected a '{expected_variant}' checkpoint, got '{data['variant']}'"
         raise CheckpointError(msg)
+    try:
+        config = drop_retired(data["config"], f"refusing {p}")
+    except ConfigError as exc:
+        raise CheckpointError(str(exc)) from exc
     return CheckpointBundle(
         state_spec=spec,
         model_config=ModelConfig.from_dict(data["model_config"]),
@@ -161,7 +168,7 @@ def load_checkpoint(
         tau_e=float(data["tau_e"]),
         tau_delta=None if data["tau_delta"] is None else TauDelta.from_dict(data["tau_delta"]),
         variant=str(data["variant"]),
-        config=dict(data["config"]),
+        config=config,
         metrics=dict(data["metrics"]),
         energy_weights=data["energy_weights"],
     )

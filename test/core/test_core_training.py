@@ -13,9 +13,12 @@ from physreflect_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from physreflect_ros.core.energy import FeasibilityScorer
 from physreflect_ros.core.errors import CheckpointError, ConfigError, DatasetError
 from physreflect_ros.core.evaluation import energy_auroc, evaluate_backbone
+from physreflect_ros.core.phase1_config import RETIRED
 from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.core.toy import ToyConfig, make_toy_dataset, toy_segments, toy_state_spec
-from physreflect_ros.core.training import Phase1Config, TransitionDataset, task_balanced_cdf, task_rows, train_phase1
+from physreflect_ros.core.training import Phase1Config, TransitionDataset, train_phase1
+
+ROOT = Path(__file__).resolve().parents[2]
 
 TOY = ToyConfig()
 
@@ -136,7 +139,8 @@ def test_resume_after_interruption_matches(toy_data, tmp_path: Path) -> None:
     part = small_config(epochs_joint=1, epochs_refine=0, epochs_align=0, max_steps_per_epoch=4)
     train_phase1(part, mix, hq, spec, tmp_path / "cut", progress=False)
     state = torch.load(tmp_path / "cut" / "train_state.pt", weights_only=True)
-    state["config"] = full_cfg.to_dict()
+    # as written before options were retired: they name the values the code now always uses
+    state["config"] = {**full_cfg.to_dict(), **RETIRED}
     torch.save(state, tmp_path / "cut" / "train_state.pt")
     resumed = train_phase1(full_cfg, mix, hq, spec, tmp_path / "cut", progress=False)
     assert len(resumed.metrics["history"]) == 2
@@ -178,27 +182,6 @@ def test_policy_on_hq_with_ignored_fields(toy_data, tmp_path: Path) -> None:
         small_config(policy_data="expert")
     with pytest.raises(ConfigError, match="not StateSpec fields"):
         train_phase1(small_config(policy_ignored_fields=["nope"]), mix, hq, spec, None, progress=False)
-
-
-def test_cosine_lr_decay_runs_and_is_deterministic(toy_data, tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="lr_decay"):
-        Phase1Config(lr_decay="step")
-    mix, hq = toy_data
-    spec = toy_state_spec()
-    cfg = small_config(epochs_joint=2, epochs_refine=1, epochs_align=0, max_steps_per_epoch=4, lr_decay="cosine")
-    ref = train_phase1(cfg, mix, hq, spec, tmp_path / "ref", progress=False)
-    const = train_phase1(
-        small_config(epochs_joint=2, epochs_refine=1, epochs_align=0, max_steps_per_epoch=4),
-        mix, hq, spec, tmp_path / "const", progress=False,
-    )
-    # the first step runs at the full lr either way; later ones differ
-    assert ref.metrics["history"][0]["total"] != pytest.approx(const.metrics["history"][0]["total"], rel=1e-9)
-    # deterministic: the lr is a function of the step index only
-    again = train_phase1(cfg, mix, hq, spec, tmp_path / "again", progress=False)
-    def strip(hist: list[dict[str, object]]) -> list[dict[str, object]]:
-        return [{k: v for k, v in r.items() if k != "seconds"} for r in hist]
-
-    assert strip(again.metrics["history"]) == strip(ref.metrics["history"])
 
 
 def test_rollout_cycle_loss_option(toy_data, tmp_path: Path) -> None:
@@ -352,59 +335,6 @@ def test_end_padding_through_every_policy_stage(toy_data, tmp_path: Path) -> Non
         )
 
 
-def _two_tasks(n_major: int, n_minor: int) -> tuple[TransitionDataset, StateSpec]:
-    """Episodes of 10 steps of two tasks (a one-hot 'task' block) that move x in opposite directions."""
-    eps = n_major + n_minor
-    rows = eps * 10
-    minor = np.repeat(np.arange(eps) >= n_major, 10)
-    step = np.tile(np.arange(10), eps)
-    states = np.stack([~minor, minor, step / 9.0], axis=1).astype(np.float32)
-    acts = np.zeros((rows, 7), dtype=np.float32)
-    acts[:, 0] = np.where(minor, -0.6, 0.6)
-    acts[:, 1:6] = np.random.default_rng(0).normal(0.0, 0.02, size=(rows, 5))
-    acts[:, 6] = 1.0
-    spec = StateSpec(("task.a", "task.b", "progress"), {"task": (0, 2), "progress": (2, 3)})
-    return TransitionDataset(states, acts, states.copy(), np.repeat(np.arange(eps), 10), step), spec
-
-
-def test_task_balanced_cdf_draws_every_task_equally() -> None:
-    """policy_task_balance: task draws each task's rows equally often, whatever their share of the data."""
-    spec = StateSpec(("task.a", "task.b", "task.c", "x"), {"task": (0, 3), "x": (3, 4)})
-    task = np.repeat([0, 1, 2], [800, 150, 50])
-    states = np.zeros((1000, 4), dtype=np.float32)
-    states[np.arange(1000), task] = 1.0
-    cdf = task_balanced_cdf(states, spec)
-    assert cdf.shape == (1000,) and np.all(np.diff(cdf) >= 0) and cdf[-1] == pytest.approx(1.0)
-    picks = np.searchsorted(cdf, np.random.default_rng(0).random(60_000), side="right")
-    share = np.bincount(task[picks], minlength=3) / picks.size
-    assert share == pytest.approx([1 / 3] * 3, abs=0.01)
-    # rows without a task flag are a group of their own
-    states[:100, :3] = 0.0
-    picks = np.searchsorted(task_balanced_cdf(states, spec), np.random.default_rng(1).random(60_000), side="right")
-    assert (picks < 100).mean() == pytest.approx(0.25, abs=0.01)
-    with pytest.raises(ConfigError, match="block 'task'"):
-        task_balanced_cdf(states, StateSpec(("a", "b", "c", "x")))
-    with pytest.raises(ConfigError, match="policy_task_balance"):
-        Phase1Config(policy_task_balance="uniform")
-    assert Phase1Config().policy_task_balance == "none"  # configs saved before the key trained so
-
-
-def test_task_balance_fits_the_minority_task() -> None:
-    """With one task at 3% of the data, balanced draws fit its motion; uniform draws barely see it."""
-    torch.set_num_threads(1)
-    data, spec = _two_tasks(97, 3)
-    errors = {}
-    for balance in ("none", "task"):
-        cfg = small_config(
-            epochs_joint=10, epochs_refine=0, epochs_align=0, max_steps_per_epoch=10, policy_data="hq",
-            policy_ema=0.0, holdout_fraction=0.0, n_components=2, batch_size=64, policy_task_balance=balance,
-        )
-        res = train_phase1(cfg, data, data, spec, None, progress=False)
-        seg = res.policy.sample(np.array([0.0, 1.0, 0.5]), "", k=200, horizon=4, rng=np.random.default_rng(0))
-        errors[balance] = float(np.abs(seg[:, :, 0].mean() - (-0.6)))
-    assert errors["task"] < 0.5 * errors["none"], errors
-
-
 def test_init_from_warm_starts_and_refuses_a_mismatch(trained, toy_data, tmp_path: Path) -> None:
     """init_from starts every network and the normalization from a checkpoint; a shape or layout mismatch is refused."""
     res, out = trained
@@ -435,27 +365,39 @@ def test_init_from_warm_starts_and_refuses_a_mismatch(trained, toy_data, tmp_pat
         train_phase1(small_config(init_from=str(tmp_path / "missing.pt"), **kw), mix, hq, spec, progress=False)
 
 
-def test_policy_tasks_trains_the_policy_on_the_named_tasks_only() -> None:
-    """policy_tasks keeps the policy's segments of the named tasks; unknown names and no rows are refused."""
-    torch.set_num_threads(1)
-    data, spec = _two_tasks(50, 50)
-    cfg = small_config(
-        epochs_joint=10, epochs_refine=0, epochs_align=1, max_steps_per_epoch=10, policy_data="hq",
-        policy_ema=0.0, holdout_fraction=0.0, n_components=2, batch_size=64, policy_tasks=["a"],
-    )
-    assert cfg.policy_tasks == ("a",)
-    mean_x: dict[str, dict[str, float]] = {}
-    for tasks in (("a",), ()):
-        res = train_phase1(Phase1Config.from_dict({**cfg.to_dict(), "policy_tasks": tasks}), data, data, spec, None,
-                           progress=False)
-        for name, state in (("a", [1.0, 0.0, 0.5]), ("b", [0.0, 1.0, 0.5])):
-            seg = res.policy.sample(np.array(state), "", k=200, horizon=4, rng=np.random.default_rng(0))
-            mean_x.setdefault(name, {})[",".join(tasks) or "all"] = float(seg[:, :, 0].mean())
-    # task a's motion (+0.6) is learnt either way; task b's (-0.6) only when b is a policy target
-    assert abs(mean_x["a"]["a"] - 0.6) < 0.15 and abs(mean_x["b"]["all"] + 0.6) < 0.15, mean_x
-    assert abs(mean_x["b"]["a"] + 0.6) > 0.3, mean_x
-    assert len(task_rows(data, spec, ["b"])) == 500
-    with pytest.raises(ConfigError, match=r"policy_tasks \['c'\] are not tasks of the StateSpec \(it has \['a', 'b'\]"):
-        train_phase1(small_config(policy_tasks=["a", "c"], epochs_joint=1), data, data, spec, None, progress=False)
-    with pytest.raises(DatasetError, match=r"policy_tasks \['b'\]: the policy's data has no rows"):
-        task_rows(data.subset(np.arange(100)), spec, ["b"])
+def test_retired_options_are_dropped_at_their_value_and_refused_at_another(trained, tmp_path: Path) -> None:
+    """Retired keys load at the value the code always uses; at any other value they are refused by name."""
+    cfg = Phase1Config.from_dict({**small_config().to_dict(), **RETIRED, "policy_tasks": ()})
+    assert cfg == small_config() and not set(RETIRED) & set(cfg.to_dict())
+    for key, value in (("lr_decay", "cosine"), ("policy_gripper_head", "bernoulli"), ("policy_task_balance", "task"),
+                       ("policy_tasks", ["a"])):
+        with pytest.raises(ConfigError, match=rf"Phase1Config\.{key} = .* was retired"):
+            Phase1Config.from_dict({key: value})
+    yaml_file = tmp_path / "old.yaml"
+    yaml_file.write_text("phase1:\n  epochs_joint: 2\n  lr_decay: cosine\n")
+    with pytest.raises(ConfigError, match=r"old\.yaml: Phase1Config\.lr_decay = 'cosine' was retired"):
+        Phase1Config.from_yaml(yaml_file)
+    assert not set(RETIRED) & set(Phase1Config.from_yaml(ROOT / "params/train.yaml").to_dict())
+    # a checkpoint stores its config: retired keys at the adopted value are dropped, others refused
+    _, out = trained
+    raw = torch.load(out / "checkpoint.pt", weights_only=True)
+    for value, ok in (("none", True), ("cosine", False)):
+        raw["config"]["lr_decay"] = value
+        torch.save(raw, tmp_path / f"{value}.pt")
+        if ok:
+            assert "lr_decay" not in load_checkpoint(tmp_path / f"{value}.pt").config
+        else:
+            with pytest.raises(CheckpointError, match=r"refusing .*cosine\.pt: Phase1Config\.lr_decay = 'cosine'"):
+                load_checkpoint(tmp_path / f"{value}.pt")
+
+
+@pytest.mark.parametrize("variant", ["full", "ct"])
+def test_committed_checkpoints_still_load(variant: str) -> None:
+    """models/full and models/ct were saved with retired keys (at the adopted values): they load and rebuild."""
+    path = ROOT / "models" / variant / "checkpoint.pt"
+    stored = torch.load(path, weights_only=True, map_location="cpu")["config"]
+    assert {"lr_decay", "policy_gripper_head"} <= set(stored)  # what makes this test worth having
+    b = load_checkpoint(path, expected_variant=variant)
+    cfg = Phase1Config.from_dict(b.config)
+    assert cfg.variant == variant and not set(RETIRED) & set(b.config)
+    assert b.build_policy().config.gripper_head == "gaussian"
