@@ -47,12 +47,12 @@ def test_graph_specs_bridge_modes() -> None:
     native = [s.name for s in graph_specs(record=False)]
     assert "trajectory_bridge" not in native
     sim = {s.name: s for s in graph_specs(task="lid_open", record=False, bridge="sim")}
-    assert sim["arm_driver"].parameters == {"task": "lid_open", "interface": "trajectory"}
-    assert sim["trajectory_bridge"].parameters == {"episode_manager": "external"}
+    assert sim["arm_driver"].parameters == {"task": "lid_open", "interface": "trajectory", "variant": "full"}
+    assert sim["trajectory_bridge"].parameters == {"episode_manager": "external", "variant": "full"}
     assert [s.name for s in graph_specs(record=False, bridge=True)] == list(sim)
     robot = {s.name: s for s in graph_specs(task="lid_open", record=False, bridge="robot")}
     assert "arm_driver" not in robot and robot["trajectory_bridge"].parameters == {
-        "episode_manager": "bridge", "task": "lid_open"}
+        "episode_manager": "bridge", "task": "lid_open", "variant": "full"}
     assert robot["trajectory_bridge"].params_files == [ROOT / "params" / "trajectory_bridge.yaml"]
     with pytest.raises(ValueError, match="bridge"):
         graph_specs(bridge="hardware")

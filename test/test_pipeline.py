@@ -196,3 +196,13 @@ def test_a_rebuilt_checkpoint_is_judged_by_what_it_computes_with(tmp_path: Path)
     ck["tau_e"] = float(ck["tau_e"]) * 2
     torch.save(ck, tmp_path / "other.pt")
     assert checkpoint_differences(src, tmp_path / "other.pt") == [f"forward_state.{name}", "tau_e"]
+
+
+def test_a_retired_option_at_its_fixed_value_is_not_a_parameter(tmp_path: Path) -> None:
+    from physreflect_ros.pipeline.hashing import params_sha256
+
+    (tmp_path / "a.yaml").write_text("phase1:\n  seed: 0\n  lr: 0.001\n")
+    (tmp_path / "b.yaml").write_text("phase1:\n  lr: 0.001  # same\n  seed: 0\n  lr_decay: none\n")
+    (tmp_path / "c.yaml").write_text("phase1:\n  seed: 0\n  lr: 0.001\n  lr_decay: cosine\n")
+    assert params_sha256(tmp_path / "a.yaml") == params_sha256(tmp_path / "b.yaml")
+    assert params_sha256(tmp_path / "a.yaml") != params_sha256(tmp_path / "c.yaml")

@@ -25,6 +25,25 @@ def default_params_dir() -> Path:
     return Path(sys.prefix) / "share" / "physreflect_ros" / "params"
 
 
+def _sampler_variant(files: Sequence[Path], overrides: Mapping[str, Mapping[str, Any]] | None) -> str:
+    """The variant policy_sampler gets from these parameter files (later files win; in a file its own
+    section over the '/**' wildcard) and the overrides; '' when none names one."""
+    import yaml
+
+    found = ""
+    for f in files:
+        try:
+            doc = yaml.safe_load(Path(f).read_text(encoding="utf-8")) or {}
+        except (OSError, yaml.YAMLError):
+            continue  # the nodes refuse a broken file themselves, by name
+        for key in ("/**", "**", "/policy_sampler", "policy_sampler"):
+            section = doc.get(key) if isinstance(doc, dict) else None
+            values = section.get("ros__parameters") if isinstance(section, dict) else None
+            if isinstance(values, dict) and "variant" in values:
+                found = str(values["variant"])
+    return str((overrides or {}).get("policy_sampler", {}).get("variant", found))
+
+
 def graph_specs(
     *,
     task: str | None = None,
@@ -53,15 +72,8 @@ def graph_specs(
     elif mode == "sim":
         names.insert(names.index("arm_driver") + 1, "trajectory_bridge")
     pdir = params_dir or default_params_dir()
-    if not variant:  # what the decision nodes will run, so the driver's EpisodeStatus can say it
-        from physreflect_ros.graph.params import read_node_params
-
-        files = [f for f in [pdir / "policy_sampler.yaml", *extra_params_files] if Path(f).is_file()]
-        ps = read_node_params(files, ["policy_sampler"]).values["policy_sampler"]
-        ps.update((overrides or {}).get("policy_sampler", {}))
-        shown = str(ps.get("variant", ""))
-    else:
-        shown = variant
+    # what the decision nodes will run, so the driver's EpisodeStatus can say it
+    shown = variant or _sampler_variant([pdir / "policy_sampler.yaml", *extra_params_files], overrides)
     specs = []
     for name in names:
         if name == "recorder" and not record:

@@ -55,11 +55,14 @@ def checkpoint_differences(committed: Path, rebuilt: Path) -> list[str]:
 
     import torch
 
+    from physreflect_ros.core.phase1_config import RETIRED
     from physreflect_ros.core.training import Phase1Config
 
     a = torch.load(committed, map_location="cpu", weights_only=True)
     b = torch.load(rebuilt, map_location="cpu", weights_only=True)
-    defaults = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(Phase1Config()).items()}
+    # a retired key (core/phase1_config.RETIRED) at the value the code now always uses reads as absent
+    defaults = {**RETIRED, **{k: list(v) if isinstance(v, tuple) else v
+                              for k, v in dataclasses.asdict(Phase1Config()).items()}}
     out: list[str] = []
     _walk(a, b, "", out, defaults)
     return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 from collections.abc import Iterable, Mapping
@@ -67,7 +68,12 @@ def subset(files: Mapping[str, str], path: str) -> dict[str, str]:
 
 
 def params_sha256(path: Path) -> str | None:
-    """Hash of a parameter file's parsed content (comments and key order do not count); None if absent."""
+    """Hash of what a parameter file means; None if absent.
+
+    Its parsed content: comments and key order do not count, nor does a retired Phase I option
+    (core/phase1_config.RETIRED) written at the value the code now always uses, since training is
+    the same with or without it.
+    """
     p = Path(path)
     if not p.is_file():
         return None
@@ -76,6 +82,13 @@ def params_sha256(path: Path) -> str | None:
             doc = yaml.safe_load(p.read_text(encoding="utf-8"))
         except yaml.YAMLError:
             return file_sha256(p)
+        if isinstance(doc, dict) and isinstance(doc.get("phase1"), dict):
+            from physreflect_ros.core.errors import ConfigError
+            from physreflect_ros.core.phase1_config import drop_retired
+
+            # a retired option at another value stays in, and the hash differs
+            with contextlib.suppress(ConfigError):
+                doc = {**doc, "phase1": drop_retired(doc["phase1"], str(p))}
         canon = json.dumps(doc, sort_keys=True, separators=(",", ":"), default=str)
         return hashlib.sha256(canon.encode()).hexdigest()
     return file_sha256(p)
