@@ -10,3 +10,6 @@ uint32 seed                     # seed for the scene and disturbance schedule (S
 string task                     # task name ("" = the driver's configured task)
 string disturbances             # disturbance level or spec ("" = none)
 uint32 max_steps                # decision step limit (0 = the task's default)
+string run_token                # the client's id for this run: the driver's statuses of its episodes carry it,
+                                # and only it may stop them ("" = anonymous, e.g. ros2 topic pub)
+bool preempt                    # START while another run's episode runs: end that one first (else refused)

@@ -23,3 +23,4 @@ string driver_state             # arm_driver: "idle", "running", "holding: <why>
 uint32 resample_count           # resamples behind the executed segments so far
 uint32 reflection_count         # guidance tokens that took effect so far (a new token in an executed segment)
 string[] disturbances_fired     # "name@step" of each disturbance event so far
+string run_token                # EpisodeCommand.run_token of the run this episode belongs to

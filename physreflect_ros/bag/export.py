@@ -48,12 +48,12 @@ def iter_rows(path: str | Path, topic: str, report: Any = None) -> Iterator[dict
     """Flattened rows of one topic, in file order."""
     from physreflect_ros.bag.plain import from_rosbags
     from physreflect_ros.bag.reader import iter_messages
-    from physreflect_ros.bag.typestore import typestore
+    from physreflect_ros.bag.typestore import store_for
 
-    store = typestore()
     for m in iter_messages(path, topics=[topic], report=report):
         row: dict[str, Any] = {"log_time_ns": m.log_time}
-        row.update(flatten(from_rosbags(store.deserialize_cdr(m.data, m.typename), store)))
+        st = store_for(m)  # a message of an older definition is exported as it was recorded
+        row.update(flatten(from_rosbags(st.deserialize_cdr(m.data, m.typename), st)))
         yield row
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from physreflect_ros.bag.errors import BagError
 from physreflect_ros.bag.reader import ReadReport, is_finalized, iter_messages
 from physreflect_ros.bag.repair import repair_bag
-from physreflect_ros.bag.typestore import typestore
+from physreflect_ros.bag.typestore import store_for, typestore
 from physreflect_ros.graph.records import TRANSITION_TYPE
 
 
@@ -102,7 +102,7 @@ def iter_failures(
                 entry["repair"] = r.summary()
             read = ReadReport(bag)
             for m in iter_messages(bag, report=read, typenames=[TRANSITION_TYPE]):
-                msg: Any = store.deserialize_cdr(m.data, TRANSITION_TYPE)
+                msg: Any = (store_for(m) if m.schema else store).deserialize_cdr(m.data, TRANSITION_TYPE)
                 entry["transitions"] += 1
                 rep.transitions += 1
                 if progress is not None:

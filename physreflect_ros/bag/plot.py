@@ -46,9 +46,8 @@ def load_traces(path: str | Path) -> tuple[dict[int, EpisodeTrace], Any]:
 
     from physreflect_ros.bag.plain import from_rosbags
     from physreflect_ros.bag.reader import ReadReport, iter_messages
-    from physreflect_ros.bag.typestore import typestore
+    from physreflect_ros.bag.typestore import store_for
 
-    store = typestore()
     report = ReadReport(Path(path))
     eps: dict[int, EpisodeTrace] = {}
 
@@ -56,7 +55,8 @@ def load_traces(path: str | Path) -> tuple[dict[int, EpisodeTrace], Any]:
         return eps.setdefault(eid, EpisodeTrace(eid))
 
     for m in iter_messages(path, topics=[ENERGY, TRANSITION, GUIDANCE, STATUS], report=report):
-        p = from_rosbags(store.deserialize_cdr(m.data, m.typename), store)
+        st = store_for(m)
+        p = from_rosbags(st.deserialize_cdr(m.data, m.typename), st)
         eid = int(p["episode_id"])
         if m.topic == ENERGY:
             en = np.asarray(p["energies"], dtype=np.float64)

@@ -32,6 +32,7 @@ class BagMessage:
     log_time: int  # ns
     data: bytes
     sequence: int = 0
+    schema: bytes = b""  # the channel's ros2msg definition as recorded (decode with typestore.store_for)
 
 
 @dataclass
@@ -112,7 +113,7 @@ def _stream_file(
     mcap_path: Path, wanted: set[str] | None, rep: ReadReport, types: set[str] | None = None
 ) -> Iterator[BagMessage]:
     schemas: dict[int, Schema] = {}
-    channels: dict[int, tuple[str, str]] = {}
+    channels: dict[int, tuple[str, str, bytes]] = {}
     with mcap_path.open("rb") as f:
         reader = StreamReader(f, validate_crcs=True, record_size_limit=1 << 30)
         records = reader.records
@@ -136,16 +137,18 @@ def _stream_file(
                 schemas[record.id] = record
             elif isinstance(record, Channel):
                 schema = schemas.get(record.schema_id)
-                channels[record.id] = (record.topic, schema.name if schema else "")
+                channels[record.id] = (record.topic, schema.name if schema else "",
+                                       bytes(schema.data) if schema else b"")
             elif isinstance(record, Message):
-                topic, typename = channels.get(record.channel_id, ("", ""))
+                topic, typename, definition = channels.get(record.channel_id, ("", "", b""))
                 if not topic:
                     rep.error = f"{mcap_path.name}: message on unknown channel {record.channel_id}"
                     return
                 if (wanted is None or topic in wanted) and (types is None or typename in types):
                     rep.messages += 1
                     rep.per_topic[topic] = rep.per_topic.get(topic, 0) + 1
-                    yield BagMessage(topic, typename, record.log_time, bytes(record.data), record.sequence)
+                    yield BagMessage(topic, typename, record.log_time, bytes(record.data), record.sequence,
+                                     definition)
             rep.bytes_read = f.tell()
 
 

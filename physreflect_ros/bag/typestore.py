@@ -2,6 +2,10 @@
 
 rclpy's serialized bytes of our messages equal rosbags' CDR bytes of the same content (tested), so
 the recorder can write what it receives without converting, and bags are read without rclpy.
+
+A bag recorded by an older version of our messages carries its own definitions (every MCAP
+channel's ros2msg schema): store_for_schema decodes such a message as it was written, so a
+message definition that grows a field never makes older recordings unreadable.
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ import os
 import sys
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
@@ -65,6 +70,35 @@ def _typestore_for(msg_dir: str) -> Typestore:
 def typestore(msg_dir: Path | None = None) -> Typestore:
     """The ROS 2 Jazzy typestore with our message types registered (cached per msg dir)."""
     return _typestore_for(str(find_msg_dir() if msg_dir is None else msg_dir))
+
+
+@lru_cache(maxsize=64)
+def store_for_schema(typename: str, schema: bytes) -> Typestore:
+    """The typestore that decodes `typename` as a bag's embedded ros2msg schema defines it: ours when
+    the definitions agree (or the bag has none), else one with the bag's definitions in place of ours."""
+    ours = typestore()
+    if not schema:
+        return ours
+    try:
+        theirs = get_types_from_msg(schema.decode("utf-8"), typename)
+    except Exception:  # a schema we cannot parse: decode with ours, as before
+        return ours
+    if all(name in ours.fielddefs and ours.fielddefs[name] == defs for name, defs in theirs.items()):
+        return ours
+    store = get_typestore(Stores.ROS2_JAZZY)
+    types = {}
+    for name, text in msg_texts(find_msg_dir()).items():
+        types.update(get_types_from_msg(text, name))
+    base = set(store.fielddefs)
+    # ours for every type the bag does not define, the bag's for the ones it does (ROS's own stay Jazzy's)
+    store.register({k: v for k, v in types.items() if k not in theirs and k not in base})
+    store.register({k: v for k, v in theirs.items() if k not in base})
+    return store
+
+
+def store_for(message: Any) -> Typestore:
+    """The typestore for a BagMessage (its recorded definition, or ours)."""
+    return store_for_schema(message.typename, getattr(message, "schema", b"") or b"")
 
 
 def type_name(short: str) -> str:

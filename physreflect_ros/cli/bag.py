@@ -124,7 +124,9 @@ class _EpisodeTally:
 
             self.store = typestore()
         try:
-            msg = self.store.deserialize_cdr(m.data, m.typename)
+            from physreflect_ros.bag.typestore import store_for
+
+            msg = store_for(m).deserialize_cdr(m.data, m.typename)
         except Exception:  # a bag from elsewhere with another definition: no episode rows, no crash
             return
         eid = int(msg.episode_id)

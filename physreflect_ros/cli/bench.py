@@ -301,7 +301,6 @@ def run_soak_bench(args: argparse.Namespace) -> int:
     import sys
 
     import rclpy
-    from physreflect_msgs.msg import EpisodeCommand
 
     from physreflect_ros.bag.reader import read_metadata
     from physreflect_ros.bag.writer import COUNTS_KEY
@@ -309,7 +308,6 @@ def run_soak_bench(args: argparse.Namespace) -> int:
     from physreflect_ros.graph.launcher import Launcher
     from physreflect_ros.graph.soak import SoakLog, format_soak
     from physreflect_ros.graph.specs import graph_specs
-    from physreflect_ros.nodes.common import stamp_now
     from physreflect_ros.nodes.episode_client import EpisodeClient, GraphTimeout
 
     if args.episodes < 0 or args.minutes < 0 or (args.episodes == 0 and args.minutes == 0) or args.hang_s <= 0:
@@ -342,9 +340,7 @@ def run_soak_bench(args: argparse.Namespace) -> int:
                 if not launcher.poll():
                     raise
                 log.hang(e, args.hang_s, str(exc).rsplit("last status: ", 1)[-1])
-                stop = EpisodeCommand(command=EpisodeCommand.COMMAND_STOP, episode_id=e)
-                stop.header.stamp = stamp_now(client)
-                client.pub.publish(stop)
+                client.stop_episode(e)
                 hung_in_a_row += 1
                 if hung_in_a_row >= 3:
                     print("[soak] three hangs in a row: stopping", file=sys.stderr)

@@ -415,9 +415,8 @@ def summarize_bag(path: Any, topics: tuple[str, ...] | list[str] = DEFAULT_TOPIC
     """The same summary, computed from a bag (log times as `now`): what a monitor would have shown."""
     from physreflect_ros.bag.plain import from_rosbags
     from physreflect_ros.bag.reader import iter_messages
-    from physreflect_ros.bag.typestore import typestore
+    from physreflect_ros.bag.typestore import store_for
 
-    store = typestore()
     state: MonitorState | None = None
     last = 0.0
     wanted = [t if t.startswith("/") else "/" + t for t in topics]
@@ -425,7 +424,8 @@ def summarize_bag(path: Any, topics: tuple[str, ...] | list[str] = DEFAULT_TOPIC
         now = m.log_time / 1e9
         if state is None:
             state = MonitorState(wanted, start=now)
-        plain = from_rosbags(store.deserialize_cdr(m.data, m.typename), store) if m.topic in DECODED_TOPICS else None
+        st = store_for(m)
+        plain = from_rosbags(st.deserialize_cdr(m.data, m.typename), st) if m.topic in DECODED_TOPICS else None
         state.on_message(m.topic, plain, now)
         last = now
     if state is None:

@@ -157,16 +157,22 @@ class ArmDriver(ArmEpisodeNode):
 
     # episodes -------------------------------------------------------------------------------------
     def _on_command(self, msg: EpisodeCommand) -> None:
-        if msg.command == EpisodeCommand.COMMAND_STOP:
-            if self._pending_start is not None and self._pending_start[0].episode_id == msg.episode_id:
-                self._pending_start = None
-            if self.active and msg.episode_id == self.episode_id:
-                self.active = False
-                self._publish_status(EpisodeStatus.EVENT_END, reason="aborted")
+        if (msg.command == EpisodeCommand.COMMAND_STOP and self._pending_start is not None
+                and self._pending_start[0].episode_id == msg.episode_id
+                and self._pending_start[0].run_token == msg.run_token):
+            self._pending_start = None  # a start still waiting for the bridge, withdrawn by its own run
             return
-        if msg.command != EpisodeCommand.COMMAND_START:
-            self._reject("episode_command", f"unknown command {msg.command}")
+        v = self.judge(msg)
+        if v.action == "stop":
+            self.active = False
+            self._publish_status(EpisodeStatus.EVENT_END, reason=v.reason)
             return
+        if v.action not in ("start", "preempt"):
+            return
+        if v.action == "preempt":
+            # the running episode ends first, under its own run's token, so its client stops waiting at once
+            self.active = False
+            self._publish_status(EpisodeStatus.EVENT_END, reason=v.reason)
         if self.trajectory_mode and self.count_publishers(self.params["trajectory_topic"]) == 0:
             # behind a bridge, an episode whose first segment nobody turns into a trajectory would only
             # time out: start it once the bridge is up (checked by the watchdog timer)
@@ -187,6 +193,7 @@ class ArmDriver(ArmEpisodeNode):
             return
         self.task = task
         self.episode_id = int(msg.episode_id)
+        self.run_token = str(msg.run_token)
         self.seed = int(msg.seed)
         self.max_steps = int(msg.max_steps) or int(self.env.max_steps)
         self.expected_step = 0

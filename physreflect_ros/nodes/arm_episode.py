@@ -12,8 +12,9 @@ import time
 from collections.abc import Sequence
 
 import numpy as np
-from physreflect_msgs.msg import ActionSegment, EpisodeStatus
+from physreflect_msgs.msg import ActionSegment, EpisodeCommand, EpisodeStatus
 
+from physreflect_ros.graph.protocol import Verdict, judge_start, judge_stop, who
 from physreflect_ros.nodes.common import ManagedNode, Param, RejectLog, stamp_now
 from physreflect_ros.robot.segments import check_segment
 
@@ -31,6 +32,7 @@ class ArmEpisodeNode(ManagedNode):
         self.task = str(self.params["task"])
         self.holding = ""
         self.last_command = time.monotonic()
+        self.run_token = ""  # EpisodeCommand.run_token of the running episode's run (graph.protocol)
         self.reset_counts()
 
     def reset_counts(self) -> None:
@@ -38,6 +40,22 @@ class ArmEpisodeNode(ManagedNode):
         self.resample_count = 0
         self.reflection_count = 0
         self._last_token = ""
+
+    def judge(self, msg: EpisodeCommand) -> Verdict:
+        """What to do with an EpisodeCommand under the episode protocol (graph.protocol); a refusal is
+        counted and logged here, a preemption logged with who preempted."""
+        running = (int(self.episode_id or 0), self.run_token) if self.active else None
+        if msg.command == EpisodeCommand.COMMAND_STOP:
+            v = judge_stop(running, int(msg.episode_id), msg.run_token)
+        elif msg.command == EpisodeCommand.COMMAND_START:
+            v = judge_start(running, int(msg.episode_id), msg.run_token, bool(msg.preempt))
+        else:
+            v = Verdict("refuse", f"unknown command {msg.command}")
+        if v.action == "refuse":
+            self.rejects("episode_command", v.reason)
+        elif v.action == "preempt":
+            self.get_logger().warning(f"episode {self.episode_id} of {who(self.run_token)} {v.reason}")
+        return v
 
     def check_command(self, msg: ActionSegment, running: bool) -> tuple[np.ndarray | None, str]:
         """(the segment's actions, "") or (None, why not) for an episode that is `running`."""
@@ -74,6 +92,7 @@ class ArmEpisodeNode(ManagedNode):
         s.header.stamp = stamp_now(self)
         s.episode_id, s.event, s.seed, s.task = self.episode_id or 0, event, self.seed, self.task
         s.variant = str(self.params.get("variant", ""))
+        s.run_token = self.run_token
         s.step_id = self.expected_step
         s.done = not self.active
         s.termination_reason = reason

@@ -46,6 +46,9 @@ class EpisodeOutcome:
         }
 
 
+START_TIMEOUT_S = 60.0  # a START the driver neither starts nor answers within this is reported
+
+
 class GraphTimeout(RuntimeError):
     """The graph did not do what was expected in time; the message says what was seen."""
 
@@ -53,8 +56,13 @@ class GraphTimeout(RuntimeError):
 class EpisodeClient(Node):
     """Starts episodes and waits for their end."""
 
-    def __init__(self, node_name: str = "episode_client") -> None:
+    def __init__(self, node_name: str = "episode_client", run_token: str | None = None) -> None:
         super().__init__(node_name)
+        from physreflect_ros.graph.protocol import new_token
+
+        # this run's id (graph.protocol): our commands carry it, and only statuses that carry it are ours
+        self.run_token = new_token() if run_token is None else run_token
+        self.foreign_statuses = 0
         self.pub = advertise(self, EpisodeCommand, Topics.EPISODE_COMMAND, RELIABLE_QOS)
         self.status: dict[int, EpisodeStatus] = {}
         self.transitions: dict[int, int] = {}
@@ -66,6 +74,9 @@ class EpisodeClient(Node):
 
     def _on_status(self, msg: EpisodeStatus) -> None:
         self.last_status = msg
+        if msg.run_token != self.run_token:
+            self.foreign_statuses += 1  # another run's episode (or a forged status): never ours
+            return
         self.status[msg.episode_id] = msg
 
     def _on_transition(self, msg: Transition) -> None:
@@ -91,7 +102,10 @@ class EpisodeClient(Node):
         s = self.last_status
         if s is None:
             return "no EpisodeStatus received"
-        return (f"episode {s.episode_id} event {s.event} step {s.step_id} stage {s.stage_index} "
+        from physreflect_ros.graph.protocol import who
+
+        whose = "this run" if s.run_token == self.run_token else who(s.run_token)
+        return (f"episode {s.episode_id} of {whose} event {s.event} step {s.step_id} stage {s.stage_index} "
                 f"driver '{s.driver_state}' reason '{s.termination_reason}'")
 
     # what each node of the loop shows on the graph once it is up: (topic, role, who provides it)
@@ -138,16 +152,33 @@ class EpisodeClient(Node):
         end = time.monotonic() + settle_s
         self.spin_until(lambda: time.monotonic() > end, settle_s + 5.0, "discovery to settle", alive)
 
-    def run_episode(self, episode_id: int, seed: int, *, task: str = "", disturbances: str = "",
-                    max_steps: int = 0, timeout_s: float = 300.0,
-                    alive: Callable[[], bool] | None = None) -> EpisodeOutcome:
-        """Start one episode and wait for its EVENT_END."""
+    def command(self, kind: int, episode_id: int, *, seed: int = 0, task: str = "", disturbances: str = "",
+                max_steps: int = 0, preempt: bool = False) -> EpisodeCommand:
+        """An EpisodeCommand of this run (published by the caller)."""
         cmd = EpisodeCommand()
         cmd.header.stamp = stamp_now(self)
-        cmd.command, cmd.episode_id, cmd.seed = EpisodeCommand.COMMAND_START, episode_id, seed
+        cmd.command, cmd.episode_id, cmd.seed = kind, episode_id, seed
         cmd.task, cmd.disturbances, cmd.max_steps = task, disturbances, max_steps
+        cmd.run_token, cmd.preempt = self.run_token, preempt
+        return cmd
+
+    def stop_episode(self, episode_id: int) -> None:
+        """Ask the driver to end this run's episode (its END status says 'aborted')."""
+        self.pub.publish(self.command(EpisodeCommand.COMMAND_STOP, episode_id))
+
+    def run_episode(self, episode_id: int, seed: int, *, task: str = "", disturbances: str = "",
+                    max_steps: int = 0, timeout_s: float = 300.0, start_timeout_s: float = START_TIMEOUT_S,
+                    preempt: bool = False, alive: Callable[[], bool] | None = None) -> EpisodeOutcome:
+        """Start one episode and wait for its EVENT_END (an abort or preemption ends the wait at once,
+        with the reason); GraphTimeout if the driver has not started it within start_timeout_s."""
+        cmd = self.command(EpisodeCommand.COMMAND_START, episode_id, seed=seed, task=task,
+                           disturbances=disturbances, max_steps=max_steps, preempt=preempt)
         t0 = time.monotonic()
         self.pub.publish(cmd)
+        # a refused START (another run's episode is running) would otherwise be waited out in silence
+        self.spin_until(lambda: episode_id in self.status, start_timeout_s,
+                        f"the driver to start episode {episode_id} (a START is refused while another run's "
+                        "episode runs, unless it preempts: see the driver's log)", alive)
 
         def ended() -> bool:
             s = self.status.get(episode_id)

@@ -355,13 +355,12 @@ class TrajectoryBridge(ArmEpisodeNode):
             self._on_action(m)
 
     def _on_command(self, msg: EpisodeCommand) -> None:
-        """bridge-managed: start or stop an episode."""
-        if msg.command == EpisodeCommand.COMMAND_STOP:
-            if self.active and msg.episode_id == self.episode_id:
-                self._abort("aborted")
+        """bridge-managed: start or stop an episode (graph.protocol decides who may)."""
+        v = self.judge(msg)
+        if v.action == "stop":
+            self._abort(v.reason)
             return
-        if msg.command != EpisodeCommand.COMMAND_START:
-            self.rejects("episode_command", f"unknown command {msg.command}")
+        if v.action not in ("start", "preempt"):
             return
         from physreflect_ros.sim.tasks import TASKS
 
@@ -374,8 +373,9 @@ class TrajectoryBridge(ArmEpisodeNode):
         if task not in TASKS:
             self.rejects("episode_command", f"cannot start episode {msg.episode_id}: unknown task {task!r}")
             return
-        if self.active:
-            self._abort("aborted")
+        if self.active:  # a preemption (judge refused any other start while one runs)
+            self._abort(v.reason)
+        self.run_token = str(msg.run_token)
         self.task, self.seed = task, int(msg.seed)
         self.instruction = self.params["instruction"] or task_instruction(task, self.seed)
         self.max_steps = int(msg.max_steps) or int(TASKS[task].max_steps)

@@ -331,7 +331,7 @@ def test_simulated_arm_trajectory_interface_pairs_segments_and_trajectories(tmp_
                           and client.count_publishers(Topics.EPISODE_STATUS) >= 1
                           and pub_seg.get_subscription_count() >= 2 and pub_traj.get_subscription_count() >= 1,
                           60, "driver and bridge", alive)
-        client.pub.publish(EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=1, seed=3, max_steps=20))
+        client.pub.publish(client.command(EpisodeCommand.COMMAND_START, 1, seed=3, max_steps=20))
         client.spin_until(lambda: any(o.decision_step == 0 for o in obs), 20, "observation 0", alive)
         start = np.asarray(obs[-1].tcp_pos)
         rows = np.array([[0.0, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0]] * 3)

@@ -153,8 +153,7 @@ class _Graph:
 def _start(client: EpisodeClient, episode: int, seed: int, max_steps: int) -> None:
     from physreflect_msgs.msg import EpisodeCommand
 
-    cmd = EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=episode, seed=seed, max_steps=max_steps)
-    client.pub.publish(cmd)
+    client.pub.publish(client.command(EpisodeCommand.COMMAND_START, episode, seed=seed, max_steps=max_steps))
 
 
 def test_kill_9_recorder_then_repair_recovers_all_but_the_last_second(tiny_models: Path, tmp_path: Path) -> None:
@@ -224,7 +223,8 @@ def test_malformed_inputs_are_rejected_and_the_run_continues(tiny_models: Path, 
     assert "rejected action_segment" in logs["arm_driver"]
     for reason in ("NaN", "out of range", "unknown episode id", "expected horizon*7"):
         assert reason in logs["arm_driver"], reason
-    assert "cannot start episode" in logs["arm_driver"]
+    # the stray STARTs of a task that does not exist: refused as such when idle, by the protocol meanwhile
+    assert "cannot start episode" in logs["arm_driver"] or "from an anonymous sender refused" in logs["arm_driver"]
     assert "rejected candidate set" in logs["feasibility_scorer"]
     assert "do not match" in logs["feasibility_scorer"] and "NaN" in logs["feasibility_scorer"]
     assert "rejected observation" in logs["perception_state"]
@@ -233,3 +233,48 @@ def test_malformed_inputs_are_rejected_and_the_run_continues(tiny_models: Path, 
     _assert_same_transitions(_decode(g.bag, "/physreflect/transition") if is_finalized(g.bag) else [],
                              _in_process(tiny_models, "full", "drawer_cycle", seed, 120))
     assert np.isfinite([t["energy"] for t in _decode(g.bag, "/physreflect/transition")]).all()
+
+
+def test_a_stray_client_cannot_derail_a_run_and_a_preemption_ends_its_wait_at_once(tiny_models: Path,
+                                                                                      tmp_path: Path) -> None:
+    from physreflect_msgs.msg import EpisodeCommand, EpisodeStatus
+
+    from physreflect_ros.nodes.common import LATCHED_QOS, Topics
+
+    with _Graph(tiny_models, tmp_path, _domain(6)) as g:
+        stray = EpisodeClient("stray_client")  # another run on the same domain, with its own token
+        forge = stray.create_publisher(EpisodeStatus, Topics.EPISODE_STATUS, LATCHED_QOS)
+        g.client.spin_until(lambda: stray.pub.get_subscription_count() >= 1 and forge.get_subscription_count() >= 1,
+                            30, "the stray client to match", g.launcher.poll)
+        done: dict[str, float] = {}
+
+        def meddle() -> bool:
+            # called on every spin of the run's wait: once the episode is under way, do what a stray would
+            if "stray" not in done and g.client.transitions.get(1, 0) >= 10:
+                stray.pub.publish(stray.command(EpisodeCommand.COMMAND_START, 1, seed=99))  # same id, no preempt
+                stray.pub.publish(stray.command(EpisodeCommand.COMMAND_STOP, 1))
+                for token in (stray.run_token, ""):  # forged ENDs of episode 1, under other runs' tokens
+                    forge.publish(EpisodeStatus(episode_id=1, event=EpisodeStatus.EVENT_END, done=True,
+                                                termination_reason="forged", run_token=token))
+                done["stray"] = time.monotonic()
+            return g.launcher.poll()
+
+        o1 = g.client.run_episode(1, 12, max_steps=60, alive=meddle)
+        assert "stray" in done and o1.reason in ("timeout", "success") and o1.reason != "forged"
+        assert o1.steps == 60 or o1.success
+        assert g.client.foreign_statuses >= 2
+
+        def preempt() -> bool:
+            if "preempt" not in done and g.client.transitions.get(2, 0) >= 5:
+                stray.pub.publish(stray.command(EpisodeCommand.COMMAND_START, 7, seed=5, max_steps=5, preempt=True))
+                done["preempt"] = time.monotonic()
+            return g.launcher.poll()
+
+        o2 = g.client.run_episode(2, 13, max_steps=0, alive=preempt)
+        waited = time.monotonic() - done["preempt"]
+        assert o2.reason.startswith("preempted by episode 7 of run ") and waited < 5.0, (o2.reason, waited)
+        stray.destroy_node()
+    log = g.log("arm_driver")  # after the graph stopped: every line is in the file
+    assert "START of episode 1 from run" in log and "refused: episode 1 of run" in log
+    assert "STOP of episode 1 from run" in log and "refused" in log
+    assert "preempted by episode 7" in log
