@@ -11,6 +11,10 @@ arm_driver:
     mjcf_path: ""
     # hold position when no valid command arrives for this long (s) [0.05, 60.0]
     watchdog_timeout_s: 1.0
+    # while holding, re-send the step's observation this often, so a node that restarted or joined late gets the step it missed (s, 0 = never) [0.0, 60.0]
+    resend_s: 2.0
+    # end the episode with a named error after holding this long (s, 0 = never) [0.0, 3600.0]
+    hold_timeout_s: 60.0
     # rate of joint_states, wrist_wrench, object_poses (Hz) [0.0, 500.0]
     sensor_rate_hz: 20.0
     # rate of the overhead camera image (Hz, 0 = off) [0.0, 30.0]

@@ -55,9 +55,15 @@ class DecisionNode(ManagedNode):
         subscribe(self, EpisodeStatus, Topics.EPISODE_STATUS, self._on_status, LATCHED_QOS)
 
     def _on_status(self, msg: EpisodeStatus) -> None:
-        if msg.event == EpisodeStatus.EVENT_START and msg.episode_id != self.episode_id:
-            self.episode_id = int(msg.episode_id)
-            self.start_episode(msg)
+        if msg.episode_id == self.episode_id or msg.done:
+            return
+        if msg.event == EpisodeStatus.EVENT_STAGE:
+            # a node that restarted (or started late) learns the running episode from the latched status
+            self.get_logger().info(f"joining episode {msg.episode_id}, under way at step {msg.step_id}")
+        elif msg.event != EpisodeStatus.EVENT_START:
+            return
+        self.episode_id = int(msg.episode_id)
+        self.start_episode(msg)
 
     def start_episode(self, msg: EpisodeStatus) -> None:
         """A new episode started (msg: its EpisodeStatus START)."""

@@ -180,10 +180,23 @@ class EpisodeClient(Node):
                         f"the driver to start episode {episode_id} (a START is refused while another run's "
                         "episode runs, unless it preempts: see the driver's log)", alive)
 
+        def driver_restarted() -> bool:
+            # a driver that starts publishes its idle status (episode 0): ours is gone with its old process
+            d = self.last_status
+            return d is not None and d.episode_id == 0 and d.driver_state == "idle" and d.run_token != self.run_token
+
         def ended() -> bool:
             s = self.status.get(episode_id)
-            return s is not None and s.event == EpisodeStatus.EVENT_END and s.done
+            return (s is not None and s.event == EpisodeStatus.EVENT_END and s.done) or driver_restarted()
+        self.last_status = self.status[episode_id]
         self.spin_until(ended, timeout_s, f"the end of episode {episode_id} (seed {seed})", alive)
+        if driver_restarted() and not self.status[episode_id].done:
+            s = self.status[episode_id]
+            return EpisodeOutcome(
+                episode_id, seed, s.task, False, "error: the arm driver restarted during the episode (it reports "
+                "idle); the episode is lost", int(s.step_id), list(s.stage_names), [bool(x) for x in s.stages_done],
+                self.resamples.get(episode_id, 0), self.reflections.get(episode_id, 0), time.monotonic() - t0,
+                list(s.disturbances_fired))
         # the last Transition may trail the END status by a hop: give it a moment
         steps = self.status[episode_id].step_id
         try:

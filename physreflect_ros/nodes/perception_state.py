@@ -43,6 +43,8 @@ class PerceptionState(Node):
         self.history: list[Obs] = []
         self.episode_id: int | None = None
         self.rejects = RejectLog(self)
+        self._last_key: tuple[int, int, int] | None = None
+        self._last_state: AbstractState | None = None
         self.pub = advertise(self, AbstractState, Topics.STATE, STEP_DATA_QOS)
         subscribe(self, ArmObservation, Topics.OBSERVATION, self._on_obs, RELIABLE_QOS)
         spec = STATE_SPEC
@@ -55,6 +57,13 @@ class PerceptionState(Node):
         self.rejects("observation", why)
 
     def _on_obs(self, m: ArmObservation) -> None:
+        key = (int(m.episode_id), int(m.step_id), int(m.decision_step))
+        if m.decision_step >= 0 and key == self._last_key and self._last_state is not None:
+            # the driver re-sends a step's observation while it holds (a node restarted or joined late):
+            # the same state again, freshly stamped; the history already holds this observation
+            self._last_state.header.stamp = stamp_now(self)
+            self.pub.publish(self._last_state)
+            return
         arrays = {k: np.asarray(getattr(m, k), dtype=np.float64) for k in (*_SIZES, "objects", "goals", "present")}
         for k, n in _SIZES.items():
             if arrays[k].size != n:
@@ -95,6 +104,7 @@ class PerceptionState(Node):
             out.field_names, out.block_names = self._names, self._blocks
             out.block_starts, out.block_stops = self._starts, self._stops
         out.layout_digest = STATE_SPEC.digest
+        self._last_key, self._last_state = key, out
         self.pub.publish(out)
 
 

@@ -153,6 +153,8 @@ class PolicySampler(DecisionNode):
         self._waiting_since = 0.0
         self._last_error = ""
         self._ahead_since: float | None = None  # when s_{t+1} arrived while step t's Transition is awaited
+        self._first_cands: CandidateSet | None = None  # the current step's attempt-0 candidates
+        self.resent_candidates = 0
         self.transitions_skipped = 0
         self.create_timer(0.25, self._check_transition_wait)
         if self.remote is None:
@@ -209,6 +211,14 @@ class PolicySampler(DecisionNode):
         if msg.episode_done:
             return  # terminal state: no decision follows
         key = (int(msg.episode_id), int(msg.step_id))
+        first = self._first_cands
+        if (first is not None and key == (self.episode_id, self.next_step) and (self.next_step, 0) in self.sampled
+                and (first.episode_id, first.step_id) == key):
+            # the same step's state again: the driver holds and re-sends it, so whoever should have acted on our
+            # candidates (a feasibility_scorer that restarted) did not get them: send them again
+            first.header.stamp = stamp_now(self)
+            self.pub.publish(first)
+            self.resent_candidates += 1
         self.states[key] = s
         self.state_stamps[key] = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
         ahead = msg.episode_id == self.episode_id and msg.step_id > self.next_step
@@ -322,6 +332,8 @@ class PolicySampler(DecisionNode):
         msg.temperature, msg.seed = float(req.temperature), int(req.seed) & 0xFFFFFFFF
         msg.policy_backend = self.params["policy_backend"]
         msg.latency_ms = latency_ms
+        if attempt == 0:
+            self._first_cands = msg  # re-sent if the driver re-sends this step's state while it holds
         self.pub.publish(msg)
 
     # policy servers ---------------------------------------------------------------------------

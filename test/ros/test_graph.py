@@ -278,3 +278,61 @@ def test_a_stray_client_cannot_derail_a_run_and_a_preemption_ends_its_wait_at_on
     assert "START of episode 1 from run" in log and "refused: episode 1 of run" in log
     assert "STOP of episode 1 from run" in log and "refused" in log
     assert "preempted by episode 7" in log
+
+
+@pytest.mark.parametrize("victim", ["policy_sampler", "reflector", "perception_state", "feasibility_scorer"])
+def test_a_node_restarted_mid_episode_rejoins_it_or_the_episode_ends_with_a_reason(tiny_models: Path, tmp_path: Path,
+                                                                                   victim: str) -> None:
+    with _Graph(tiny_models, tmp_path, _domain(7), on_death="restart") as g:
+        _start(g.client, 1, 21, 0)
+        g.client.spin_until(lambda: g.client.transitions.get(1, 0) >= 15, 60, "15 transitions", g.launcher.poll)
+        os.kill(g.pid(victim), signal.SIGKILL)
+        before = g.client.transitions.get(1, 0)
+
+        def resumed_or_ended() -> bool:
+            s = g.client.status.get(1)
+            return (s is not None and s.done) or g.client.transitions.get(1, 0) >= before + 10
+
+        t0 = time.monotonic()
+        g.client.spin_until(resumed_or_ended, 90, f"the episode to go on or end after {victim} restarted",
+                            g.launcher.poll)
+        bound = time.monotonic() - t0
+        s = g.client.status.get(1)
+        restarts = list(g.launcher.deaths)
+    assert any(victim in d for d in restarts), restarts
+    if s is not None and s.done:
+        assert s.termination_reason, "an episode that ends after a restart says why"
+    assert bound < 90, bound
+
+
+def test_a_driver_restart_ends_the_clients_wait_with_the_reason(tiny_models: Path, tmp_path: Path) -> None:
+    # the episode dies with the simulator's process: the client is told at once, not after its timeout
+    with _Graph(tiny_models, tmp_path, _domain(8), on_death="restart") as g:
+        killed: dict[str, float] = {}
+
+        def kill_once() -> bool:
+            if not killed and g.client.transitions.get(1, 0) >= 15:
+                os.kill(g.pid("arm_driver"), signal.SIGKILL)
+                killed["at"] = time.monotonic()
+            return g.launcher.poll()
+
+        o = g.client.run_episode(1, 21, max_steps=0, timeout_s=120, alive=kill_once)
+        waited = time.monotonic() - killed["at"]
+    assert o.reason.startswith("error: the arm driver restarted during the episode"), o.reason
+    assert waited < 60 and not o.success
+
+
+def test_a_hold_that_nothing_ends_ends_the_episode_with_a_named_error(tiny_models: Path, tmp_path: Path) -> None:
+    with _Graph(tiny_models, tmp_path, _domain(9), arm_driver={"hold_timeout_s": 3.0}) as g:  # on_death ignore
+        killed: dict[str, float] = {}
+
+        def kill_once() -> bool:
+            if not killed and g.client.transitions.get(1, 0) >= 10:
+                os.kill(g.pid("policy_sampler"), signal.SIGKILL)  # not restarted: nothing will command the arm
+                killed["at"] = time.monotonic()
+            return g.launcher.poll()
+
+        o = g.client.run_episode(1, 21, max_steps=0, timeout_s=120, alive=kill_once)
+        waited = time.monotonic() - killed["at"]
+    assert o.reason.startswith("error: no valid command for"), o.reason
+    assert "hold_timeout_s 3" in o.reason and 3.0 <= waited < 15.0, waited
