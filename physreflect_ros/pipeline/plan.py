@@ -152,6 +152,7 @@ def plan(pipe: Pipeline, lock: dict[str, Any], root: Path, *, code: str = "", fo
                 elif cur != made["digest"]:
                     st.reasons.append(f"output {o} differs from what the stage wrote")
             st.code_differs = bool(code) and rec.get("code") != code
+        st.reasons = list(dict.fromkeys(st.reasons))  # two inputs from one upstream stage: said once
         st.stale = bool(st.reasons)
         status[stage.name] = st
     if only:
