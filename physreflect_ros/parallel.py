@@ -98,7 +98,8 @@ def ray_init(address: str) -> Any:
         return ray
     env = {"env_vars": {**dict.fromkeys(THREAD_VARS, "1"), "RAY_USAGE_STATS_ENABLED": "0"}}
     if address == "local":
-        kw: dict[str, Any] = {"num_cpus": os.cpu_count() or 1, "include_dashboard": False,
+        # address "local": a new instance even where `ray start` left a cluster file behind
+        kw: dict[str, Any] = {"address": "local", "num_cpus": os.cpu_count() or 1, "include_dashboard": False,
                               "_node_ip_address": "127.0.0.1"}
     else:
         target = _ray_address(address)

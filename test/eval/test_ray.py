@@ -10,6 +10,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -61,6 +62,10 @@ def ray_head(tmp_path_factory: pytest.TempPathFactory):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+        # the head leaves its address file behind; ours only, so a later `ray.init` does not look for it
+        rec = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
+        if rec.is_file() and rec.read_text().strip().endswith(f":{port}"):
+            rec.unlink()
 
 
 def _cfg(out: Path, **kw) -> runner.EvalConfig:
