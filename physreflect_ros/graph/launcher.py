@@ -155,27 +155,24 @@ class Launcher:
                     out[n.spec.name] = read(n.proc.pid)
         return out
 
-    def peak_rss_mb(self) -> dict[str, float | None]:
-        """Peak resident memory (VmHWM) of each live node process, MiB."""
+    def _status_mb(self, field: str) -> dict[str, float | None]:
+        """A memory field of /proc/<pid>/status (VmHWM, VmRSS, kB there) of each live node process, MiB."""
 
-        def vmhwm(pid: int) -> float | None:
+        def read(pid: int) -> float | None:
             for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-                if line.startswith("VmHWM:"):
+                if line.startswith(f"{field}:"):
                     return int(line.split()[1]) / 1024.0
             return None
 
-        return self._per_node(vmhwm)
+        return self._per_node(read)
+
+    def peak_rss_mb(self) -> dict[str, float | None]:
+        """Peak resident memory (VmHWM) of each live node process, MiB."""
+        return self._status_mb("VmHWM")
 
     def rss_mb(self) -> dict[str, float | None]:
         """Resident memory now (VmRSS) of each live node process, MiB."""
-
-        def vmrss(pid: int) -> float | None:
-            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-            return None
-
-        return self._per_node(vmrss)
+        return self._status_mb("VmRSS")
 
     def cpu_seconds(self) -> dict[str, float | None]:
         """CPU time (user + system) each live node process has used so far, s."""
