@@ -302,8 +302,6 @@ def run_soak_bench(args: argparse.Namespace) -> int:
 
     import rclpy
 
-    from physreflect_ros.bag.reader import read_metadata
-    from physreflect_ros.bag.writer import COUNTS_KEY
     from physreflect_ros.graph.episode import episode_seed
     from physreflect_ros.graph.launcher import Launcher
     from physreflect_ros.graph.soak import SoakLog, format_soak
@@ -355,9 +353,7 @@ def run_soak_bench(args: argparse.Namespace) -> int:
         rclpy.try_shutdown()
         launcher.stop()
     wall = time.monotonic() - t0
-    meta = read_metadata(bag) or {}
-    counts = json.loads((meta.get("custom_data") or {}).get(COUNTS_KEY, "{}"))
-    summary = log.summary(wall, counts)
+    summary = log.summary(wall, _topic_counts(bag))
     summary.update({"task": args.task, "variant": args.variant, "max_steps": args.max_steps, "hang_s": args.hang_s,
                     "bag": None if tmp else str(bag)})
     if tmp is not None:
@@ -455,7 +451,6 @@ def _environ(name: str, value: str) -> Iterator[None]:
 def _graph_run(args: argparse.Namespace, seeds: list[int], *, monitor: bool = False) -> dict[str, Any]:
     import rclpy
 
-    from physreflect_ros.bag.reader import read_metadata
     from physreflect_ros.graph.launcher import Launcher
     from physreflect_ros.graph.specs import graph_specs
     from physreflect_ros.nodes.episode_client import EpisodeClient
@@ -491,10 +486,17 @@ def _graph_run(args: argparse.Namespace, seeds: list[int], *, monitor: bool = Fa
     finally:
         rclpy.try_shutdown()
         launcher.stop()
-    meta = read_metadata(bag) or {}
-    counts = json.loads((meta.get("custom_data") or {}).get("physreflect.topic_counts", "{}"))
-    lost = {t: c["lost"] for t, c in counts.items() if c.get("lost")}
+    lost = {t: c["lost"] for t, c in _topic_counts(bag).items() if c.get("lost")}
     return {"steps": steps, "wall_s": wall, "rss": rss, "lost": lost, "cpu": cpu, "monitor": monitor_result}
+
+
+def _topic_counts(bag: Path) -> dict[str, dict[str, Any]]:
+    """Per topic, what the recorder wrote and what the publishers sent (the bag's metadata), {} if none."""
+    from physreflect_ros.bag.reader import read_metadata
+    from physreflect_ros.bag.writer import COUNTS_KEY
+
+    meta = read_metadata(bag) or {}
+    return json.loads((meta.get("custom_data") or {}).get(COUNTS_KEY, "{}"))
 
 
 def _proc_cpu_s(pid: int) -> float | None:
