@@ -191,12 +191,8 @@ class EpisodeClient(Node):
         self.last_status = self.status[episode_id]
         self.spin_until(ended, timeout_s, f"the end of episode {episode_id} (seed {seed})", alive)
         if driver_restarted() and not self.status[episode_id].done:
-            s = self.status[episode_id]
-            return EpisodeOutcome(
-                episode_id, seed, s.task, False, "error: the arm driver restarted during the episode (it reports "
-                "idle); the episode is lost", int(s.step_id), list(s.stage_names), [bool(x) for x in s.stages_done],
-                self.resamples.get(episode_id, 0), self.reflections.get(episode_id, 0), time.monotonic() - t0,
-                list(s.disturbances_fired))
+            return self._outcome(episode_id, seed, t0, lost="error: the arm driver restarted during the episode "
+                                 "(it reports idle); the episode is lost")
         # the last Transition may trail the END status by a hop: give it a moment
         steps = self.status[episode_id].step_id
         try:
@@ -204,9 +200,13 @@ class EpisodeClient(Node):
                             f"{steps} transitions of episode {episode_id}", alive)
         except GraphTimeout as exc:
             self.get_logger().warning(str(exc))
+        return self._outcome(episode_id, seed, t0)
+
+    def _outcome(self, episode_id: int, seed: int, t0: float, lost: str = "") -> EpisodeOutcome:
+        """The outcome from the episode's last status; `lost`: the episode never ended, and why."""
         s = self.status[episode_id]
         return EpisodeOutcome(
-            episode_id, seed, s.task, bool(s.success), s.termination_reason, int(s.step_id),
+            episode_id, seed, s.task, bool(s.success) and not lost, lost or s.termination_reason, int(s.step_id),
             list(s.stage_names), [bool(x) for x in s.stages_done], self.resamples.get(episode_id, 0),
             self.reflections.get(episode_id, 0), time.monotonic() - t0, list(s.disturbances_fired),
         )
