@@ -116,13 +116,12 @@ def find_bags(paths: Iterable[str | Path]) -> list[Path]:
 def iter_transitions(path: str | Path, report: ReadReport | None = None) -> Iterator[dict[str, Any]]:
     """Plain Transition records of one bag, in file order (damage ends the stream, see report)."""
     from physreflect_ros.bag.plain import from_rosbags
-    from physreflect_ros.bag.typestore import store_for, typestore
+    from physreflect_ros.bag.typestore import store_for
 
-    store = typestore()
     for m in iter_messages(path, topics=[TRANSITION_TOPIC], report=report):
         if m.typename != TRANSITION_TYPE:
             continue
-        st = store_for(m) if m.schema else store  # a bag of an older Transition decodes as recorded
+        st = store_for(m)  # a bag of an older Transition decodes as recorded
         yield from_rosbags(st.deserialize_cdr(m.data, TRANSITION_TYPE), st)
 
 

@@ -91,7 +91,6 @@ def iter_failures(
 ) -> Iterator[FailureRecord]:
     """Stream the failures of every bag (tau_delta None = the tolerance recorded with each step)."""
     rep = report if report is not None else ReplayReport()
-    store = typestore()
     for bag in bags:
         entry: dict[str, Any] = {"bag": str(bag), "transitions": 0, "failures": 0, "error": None, "repaired": False}
         rep.bags.append(entry)
@@ -102,7 +101,8 @@ def iter_failures(
                 entry["repair"] = r.summary()
             read = ReadReport(bag)
             for m in iter_messages(bag, report=read, typenames=[TRANSITION_TYPE]):
-                msg: Any = (store_for(m) if m.schema else store).deserialize_cdr(m.data, TRANSITION_TYPE)
+                # an older Transition decodes as its bag recorded it (ours when the definitions agree)
+                msg: Any = store_for(m).deserialize_cdr(m.data, TRANSITION_TYPE)
                 entry["transitions"] += 1
                 rep.transitions += 1
                 if progress is not None:

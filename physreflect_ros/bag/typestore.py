@@ -53,17 +53,22 @@ def msg_texts(msg_dir: Path | None = None) -> dict[str, str]:
     return texts
 
 
-@lru_cache(maxsize=4)
-def _typestore_for(msg_dir: str) -> Typestore:
-    store = get_typestore(Stores.ROS2_JAZZY)
-    types = {}
-    for name, text in msg_texts(Path(msg_dir)).items():
+def _our_types(msg_dir: Path) -> dict[str, Any]:
+    """rosbags type definitions of every .msg file in msg_dir (and the types they use)."""
+    types: dict[str, Any] = {}
+    for name, text in msg_texts(msg_dir).items():
         try:
             types.update(get_types_from_msg(text, name))
         except Exception as exc:  # rosbags raises its own parse errors; name the file
             msg = f"cannot parse {name}.msg: {exc}"
             raise MessageDefinitionError(msg) from exc
-    store.register(types)
+    return types
+
+
+@lru_cache(maxsize=4)
+def _typestore_for(msg_dir: str) -> Typestore:
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(_our_types(Path(msg_dir)))
     return store
 
 
@@ -86,9 +91,7 @@ def store_for_schema(typename: str, schema: bytes) -> Typestore:
     if all(name in ours.fielddefs and ours.fielddefs[name] == defs for name, defs in theirs.items()):
         return ours
     store = get_typestore(Stores.ROS2_JAZZY)
-    types = {}
-    for name, text in msg_texts(find_msg_dir()).items():
-        types.update(get_types_from_msg(text, name))
+    types = _our_types(find_msg_dir())
     base = set(store.fielddefs)
     # ours for every type the bag does not define, the bag's for the ones it does (ROS's own stay Jazzy's)
     store.register({k: v for k, v in types.items() if k not in theirs and k not in base})
