@@ -64,12 +64,13 @@ def run_reproduce(args: argparse.Namespace) -> int:
         if args.compare is not None:
             from physreflect_ros.pipeline.compare import compare_trees
 
-            ckpts = [f"{o}/checkpoint.pt" if not o.endswith(".pt") and not o.endswith(".npz") else o
-                     for s in pipe.stages for o in s.outs if o.startswith("models/") and not o.endswith(".npz")]
-            ckpts = [c for c in ckpts if (root / c).is_file() or (args.compare / c).is_file()]
-            ckpts += [str(p.relative_to(root)) for p in sorted((root / "models").glob("*/*.pt"))
-                      if str(p.relative_to(root)) not in ckpts]
-            diffs = compare_trees(root, args.compare, ckpts)
+            # every checkpoint file the pipeline commits under models/, found in either tree
+            ckpts: set[str] = set()
+            for o in (o for st in pipe.stages for o in st.outs if o.startswith("models/")):
+                for tree in (root, args.compare):
+                    found = [tree / o] if o.endswith(".pt") else (tree / o).glob("*.pt")
+                    ckpts.update(str(p.relative_to(tree)) for p in found if p.is_file())
+            diffs = compare_trees(root, args.compare, sorted(ckpts))
             for rel, d in diffs.items():
                 print(f"{rel}: " + ("identical (weights, normalization, W_a, thresholds, configs)" if not d
                                     else "DIFFERS in " + ", ".join(d[:8]) + (" ..." if len(d) > 8 else "")))
