@@ -93,6 +93,20 @@ EXECUTION_KEYS = ("k", "horizon", "execute_steps", "temperature", "max_resamples
                   "selection")
 
 
+# the nodes of a graph run, in start order (graph.specs builds their processes)
+NODES = ("recorder", "arm_driver", "perception_state", "policy_sampler", "feasibility_scorer", "reflector")
+
+
+def default_params_dir() -> Path:
+    """params/ of the source tree, or share/physreflect_ros/params of an install."""
+    import sys
+
+    here = Path(__file__).resolve().parents[2] / "params"
+    if here.is_dir():
+        return here
+    return Path(sys.prefix) / "share" / "physreflect_ros" / "params"
+
+
 def _load_yaml(path: Path) -> Mapping[str, Any]:
     import yaml
 
@@ -158,8 +172,6 @@ def execution_params(
     would refuse, and decision nodes that disagree on a shared parameter (the graph's nodes must build
     one Controller). Sections for other nodes are checked for unknown keys only.
     """
-    from physreflect_ros.graph.specs import NODES, default_params_dir
-
     pdir = params_dir or default_params_dir()
     defaults = [pdir / f"{n}.yaml" for n in NODES if (pdir / f"{n}.yaml").is_file()]
     files = [*defaults, *map(Path, extra_files)]

@@ -7,41 +7,25 @@ from pathlib import Path
 from typing import Any
 
 from physreflect_ros.graph.launcher import NodeSpec
+from physreflect_ros.graph.params import NODES, ParamsFileError, default_params_dir, read_node_params
 
-NODES = ("recorder", "arm_driver", "perception_state", "policy_sampler", "feasibility_scorer", "reflector")
+__all__ = ["BRIDGE_MODES", "DECISION_NODES", "NODES", "default_params_dir", "graph_specs"]
+
 DECISION_NODES = ("policy_sampler", "feasibility_scorer", "reflector")
 # how the arm is reached: sim = the simulated arm_driver behind trajectory_bridge (the real-robot
 # path, end to end in simulation); robot = trajectory_bridge alone, talking to a robot's own driver
 BRIDGE_MODES = ("sim", "robot")
 
 
-def default_params_dir() -> Path:
-    """params/ of the source tree, or share/physreflect_ros/params of an install."""
-    import sys
-
-    here = Path(__file__).resolve().parents[2] / "params"
-    if here.is_dir():
-        return here
-    return Path(sys.prefix) / "share" / "physreflect_ros" / "params"
-
-
 def _sampler_variant(files: Sequence[Path], overrides: Mapping[str, Mapping[str, Any]] | None) -> str:
-    """The variant policy_sampler gets from these parameter files (later files win; in a file its own
-    section over the '/**' wildcard) and the overrides; '' when none names one."""
-    import yaml
-
-    found = ""
-    for f in files:
-        try:
-            doc = yaml.safe_load(Path(f).read_text(encoding="utf-8")) or {}
-        except (OSError, yaml.YAMLError):
-            continue  # the nodes refuse a broken file themselves, by name
-        for key in ("/**", "**", "/policy_sampler", "policy_sampler"):
-            section = doc.get(key) if isinstance(doc, dict) else None
-            values = section.get("ros__parameters") if isinstance(section, dict) else None
-            if isinstance(values, dict) and "variant" in values:
-                found = str(values["variant"])
-    return str((overrides or {}).get("policy_sampler", {}).get("variant", found))
+    """The variant policy_sampler gets from these parameter files (as the nodes read them) and the
+    overrides; '' when none names one."""
+    try:
+        read = read_node_params([f for f in files if Path(f).is_file()], ["policy_sampler"])
+        found = read.values["policy_sampler"]
+    except ParamsFileError:
+        found = {}  # the nodes refuse a broken file themselves, by name
+    return str((overrides or {}).get("policy_sampler", {}).get("variant", found.get("variant", "")))
 
 
 def graph_specs(
