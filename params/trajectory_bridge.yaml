@@ -53,6 +53,10 @@ trajectory_bridge:
     ik_max_iterations: 100
     # hold when no valid segment arrives for this long (s) [0.05, 60.0]
     watchdog_timeout_s: 1.0
+    # while holding, re-send the step's observation this often, so a node that restarted or joined late gets the step it missed (s, 0 = never) [0.0, 60.0]
+    resend_s: 2.0
+    # end the episode with a named error after holding this long (s, 0 = never) [0.0, 3600.0]
+    hold_timeout_s: 60.0
     # joint_states older than this are stale (s): a segment waits this long for a fresh one; a bridge-managed episode ends with an error [0.01, 10.0]
     joint_state_timeout_s: 0.5
     # bridge-managed: tcp position error at which a step is done (m) [0.0001, 0.1]

@@ -32,14 +32,3 @@ def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from tiny_models import build_tiny_models
 
     return build_tiny_models(tmp_path_factory.mktemp("models"))
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Give multi-process graph tests one rerun: DDS discovery and scheduling on a loaded 2-core
-    machine are noisy; a second failure is a real one. Reruns are listed in the summary ('R').
-    PHYSREFLECT_NO_RERUN=1 turns the rerun off, to see first failures while debugging."""
-    if os.environ.get("PHYSREFLECT_NO_RERUN") == "1":
-        return
-    for item in items:
-        if item.get_closest_marker("graph") is not None and item.get_closest_marker("flaky") is None:
-            item.add_marker(pytest.mark.flaky(reruns=1, reruns_delay=1))

@@ -43,7 +43,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from physreflect_ros.graph.records import diagnostics_arrays
 from physreflect_ros.msgconv import as_array
-from physreflect_ros.nodes.arm_episode import ArmEpisodeNode
+from physreflect_ros.nodes.arm_episode import HOLD_PARAMS, ArmEpisodeNode
 from physreflect_ros.nodes.common import (
     COMMAND_QOS,
     LATCHED_QOS,
@@ -85,10 +85,7 @@ PARAMS = (
     Param("mjcf_path", "", "another arm MJCF (same naming contract as sim/assets/panda_arm.xml); '' = ours"),
     Param("watchdog_timeout_s", 1.0, "hold position when no valid command arrives for this long (s)",
           low=0.05, high=60.0),
-    Param("resend_s", 2.0, "while holding, re-send the step's observation this often, so a node that restarted "
-          "or joined late gets the step it missed (s, 0 = never)", low=0.0, high=60.0),
-    Param("hold_timeout_s", 60.0, "end the episode with a named error after holding this long (s, 0 = never)",
-          low=0.0, high=3600.0),
+    *HOLD_PARAMS,
     Param("sensor_rate_hz", 20.0, "rate of joint_states, wrist_wrench, object_poses (Hz)", low=0.0, high=500.0),
     Param("camera_rate_hz", 0.0, "rate of the overhead camera image (Hz, 0 = off)", low=0.0, high=30.0),
     Param("camera_size", 128, "camera image width and height (px)", low=16, high=1024),
@@ -122,8 +119,6 @@ class ArmDriver(ArmEpisodeNode):
         self.holds_acknowledged = 0
         self._gripper = 0.0
         self._pending_start: tuple[EpisodeCommand, float] | None = None
-        self._last_resend = 0.0
-        self.resent = 0
 
     # lifecycle ------------------------------------------------------------------------------------
     def setup(self) -> None:
@@ -317,24 +312,14 @@ class ArmDriver(ArmEpisodeNode):
             self._publish_status(EpisodeStatus.EVENT_STAGE)
 
     def _while_holding(self, idle: float) -> None:
-        """A hold is bounded: re-send the step's observation now and then (a restarted or late node
-        missed it; perception_state answers a repeat with the same state), and after hold_timeout_s
-        end the episode with the cause named instead of holding for ever."""
-        limit = float(self.params["hold_timeout_s"])
-        if limit and idle > limit:
+        """A hold is bounded (ArmEpisodeNode.hold_step): re-send the step now and then, end it after hold_timeout_s."""
+        reason = self.hold_step(idle, self._resend)
+        if reason:
             self.active = False
-            self.get_logger().error(f"episode {self.episode_id}: no valid command for {idle:.0f} s; ending it")
-            self._publish_status(EpisodeStatus.EVENT_END, reason=(
-                f"error: no valid command for {idle:.0f} s (hold_timeout_s {limit:g}): a node of the loop is down or "
-                "lost a message; see the launcher's log and /diagnostics"))
-            return
-        every = float(self.params["resend_s"])
-        now = time.monotonic()
-        if every and self.env is not None and now - self._last_resend >= every:
-            self._last_resend = now
-            self.resent += 1
-            self.get_logger().info(f"holding at step {self.expected_step}: re-sending its observation",
-                                   throttle_duration_sec=10.0)
+            self._publish_status(EpisodeStatus.EVENT_END, reason=reason)
+
+    def _resend(self) -> None:
+        if self.env is not None:
             self._publish_observation(self.expected_step)
 
     # trajectory interface -------------------------------------------------------------------------

@@ -3,13 +3,13 @@
 Both take physreflect/action_segment for an episode they run (or, the bridge with episode_manager
 external, follow) and report it in EpisodeStatus: they keep the same episode bookkeeping, check a
 segment against it the same way, count resamples and reflections from the commands themselves and
-fill the same EpisodeStatus fields.
+fill the same EpisodeStatus fields, and bound a hold the same way (HOLD_PARAMS, hold_step).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from physreflect_msgs.msg import ActionSegment, EpisodeCommand, EpisodeStatus
@@ -17,6 +17,14 @@ from physreflect_msgs.msg import ActionSegment, EpisodeCommand, EpisodeStatus
 from physreflect_ros.graph.protocol import Verdict, judge_start, judge_stop, who
 from physreflect_ros.nodes.common import ManagedNode, Param, RejectLog, stamp_now
 from physreflect_ros.robot.segments import check_segment
+
+# declared by both nodes: a hold re-sends the step's observation and ends the episode after a bound
+HOLD_PARAMS = (
+    Param("resend_s", 2.0, "while holding, re-send the step's observation this often, so a node that restarted "
+          "or joined late gets the step it missed (s, 0 = never)", low=0.0, high=60.0),
+    Param("hold_timeout_s", 60.0, "end the episode with a named error after holding this long (s, 0 = never)",
+          low=0.0, high=3600.0),
+)
 
 
 class ArmEpisodeNode(ManagedNode):
@@ -33,6 +41,8 @@ class ArmEpisodeNode(ManagedNode):
         self.holding = ""
         self.last_command = time.monotonic()
         self.run_token = ""  # EpisodeCommand.run_token of the running episode's run (graph.protocol)
+        self._last_resend = 0.0
+        self.resent = 0
         self.reset_counts()
 
     def reset_counts(self) -> None:
@@ -84,6 +94,26 @@ class ArmEpisodeNode(ManagedNode):
         if self.holding:
             self.get_logger().info(f"{what} resumed: leaving hold")
             self.holding = ""
+
+    def hold_step(self, idle: float, resend: Callable[[], None]) -> str:
+        """While holding `idle` s: the END reason once hold_timeout_s has passed, else "" after calling
+        `resend` (re-publish the step's observation) every resend_s."""
+        # a restarted or late node missed the step's observation; perception_state answers a repeat
+        # with the same state, so a re-send is harmless to a node that already has it
+        limit = float(self.params["hold_timeout_s"])
+        if limit and idle > limit:
+            self.get_logger().error(f"episode {self.episode_id}: no valid command for {idle:.0f} s; ending it")
+            return (f"error: no valid command for {idle:.0f} s (hold_timeout_s {limit:g}): a node of the loop is "
+                    "down or lost a message; see the launcher's log and /diagnostics")
+        every = float(self.params["resend_s"])
+        now = time.monotonic()
+        if every and now - self._last_resend >= every:
+            self._last_resend = now
+            self.resent += 1
+            self.get_logger().info(f"holding at step {self.expected_step}: re-sending its observation",
+                                   throttle_duration_sec=10.0)
+            resend()
+        return ""
 
     def new_status(self, event: int, reason: str = "") -> EpisodeStatus:
         """An EpisodeStatus with the episode, step, state and counters filled in (the caller adds the

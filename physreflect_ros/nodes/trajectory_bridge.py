@@ -48,7 +48,7 @@ from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from physreflect_ros.msgconv import as_array
-from physreflect_ros.nodes.arm_episode import ArmEpisodeNode
+from physreflect_ros.nodes.arm_episode import HOLD_PARAMS, ArmEpisodeNode
 from physreflect_ros.nodes.common import (
     COMMAND_QOS,
     LATCHED_QOS,
@@ -113,6 +113,7 @@ PARAMS = (
     Param("ik_damping", 0.05, "damping lambda of the least-squares IK (m, rad)", low=1e-4, high=1.0),
     Param("ik_max_iterations", 100, "IK iterations per trajectory point", low=1, high=1000),
     Param("watchdog_timeout_s", 1.0, "hold when no valid segment arrives for this long (s)", low=0.05, high=60.0),
+    *HOLD_PARAMS,  # bridge-managed: the bridge ends a hold it cannot leave (external: the manager does)
     Param("joint_state_timeout_s", 0.5, "joint_states older than this are stale (s): a segment waits this long "
           "for a fresh one; a bridge-managed episode ends with an error", low=0.01, high=10.0),
     Param("goal_tolerance_m", 0.005, "bridge-managed: tcp position error at which a step is done (m)",
@@ -543,6 +544,11 @@ class TrajectoryBridge(ArmEpisodeNode):
             self.get_logger().warning(f"joint_states stale (last {age})", throttle_duration_sec=5.0)
         idle = now - self.last_command
         limit = self.params["watchdog_timeout_s"]
+        if self.holding and self.managed:
+            reason = self.hold_step(idle, lambda: self._publish_observation(self.expected_step))
+            if reason:
+                self._abort(reason)
+            return
         if self.holding or self.execution is not None or self.pending is not None or idle <= limit:
             return
         self.holding = f"holding: no valid command for {idle:.2f} s (watchdog {limit} s)"

@@ -203,7 +203,7 @@ def _segment(episode: int, step: int, rows: np.ndarray) -> ActionSegment:
 def test_bridge_runs_episodes_for_a_robot_driver(tmp_path: Path) -> None:
     specs = [s for s in graph_specs(task="drawer_cycle", record=False, bridge="robot") if s.name == "trajectory_bridge"]
     assert specs[0].parameters["episode_manager"] == "bridge"
-    specs[0].parameters.update(watchdog_timeout_s=0.4, joint_state_timeout_s=0.3)
+    specs[0].parameters.update(watchdog_timeout_s=0.4, joint_state_timeout_s=0.3, resend_s=0.5, hold_timeout_s=2.0)
     domain = _domain(2)
     launcher = Launcher(specs, log_dir=tmp_path / "logs", domain_id=domain, on_death="stop")
     launcher.start()
@@ -286,10 +286,20 @@ def test_bridge_runs_episodes_for_a_robot_driver(tmp_path: Path) -> None:
         pub_seg.publish(_segment(3, 0, rows[:1]))
         spin_until(lambda: any(s.episode_id == 3 and s.driver_state.startswith("holding") for s in status), 5,
                    "the watchdog to hold")
+        # a hold is bounded: step 1's observation is re-sent (a late or restarted node gets it), then
+        # after hold_timeout_s the episode ends with the cause named
+        t_hold = time.monotonic()
+        spin_until(lambda: ended(3) is not None, 8, "the hold timeout")
+        waited = time.monotonic() - t_hold
+        assert "hold_timeout_s 2" in ended(3).termination_reason and waited < 6.0, (ended(3).termination_reason, waited)
+        step1 = [o for o in obs if o.episode_id == 3 and o.decision_step == 1]
+        assert len(step1) >= 3, f"step 1's observation sent {len(step1)} times during a 2 s hold (resend_s 0.5)"
         # the robot's driver goes quiet: the episode ends with an error instead of running blind
+        pub_cmd.publish(EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=4, seed=6, max_steps=50))
+        spin_until(lambda: any(o.episode_id == 4 and o.decision_step == 0 for o in obs), 10, "episode 4")
         robot.publishing = False
-        spin_until(lambda: ended(3) is not None, 5, "the stale joint_states stop")
-        assert ended(3).termination_reason.startswith("error: joint_states stale"), ended(3).termination_reason
+        spin_until(lambda: ended(4) is not None, 5, "the stale joint_states stop")
+        assert ended(4).termination_reason.startswith("error: joint_states stale"), ended(4).termination_reason
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
