@@ -69,4 +69,21 @@ if ! stamp_ok package "$pkg_hash" || [ ! -x "$VENV/bin/physreflect" ]; then
     | grep -v "is ignored: it is neither a file nor a directory" || true
   stamp_set package "$pkg_hash"
 fi
+# 6. Foxglove's npm protocol client for its compatibility test (test/monitor/test_ws_protocol_client.py),
+#    only where node and npm exist: the project itself needs neither
+WSP=test/monitor/ws_protocol_client
+if command -v npm >/dev/null 2>&1 && command -v node >/dev/null 2>&1; then
+  wsp_hash=$(hash_of $WSP/package.json $WSP/package-lock.json)
+  if ! stamp_ok ws_protocol "$wsp_hash" || [ ! -d $WSP/node_modules/@foxglove/ws-protocol ]; then
+    log "npm ci $WSP (@foxglove/ws-protocol, pinned in its package-lock.json)"
+    mkdir -p build
+    if npm ci --prefix $WSP --no-audit --no-fund --loglevel=error >build/npm.log 2>&1; then
+      stamp_set ws_protocol "$wsp_hash"
+    else
+      log "warning: npm ci failed (see build/npm.log); the Foxglove npm-client test will be skipped"
+    fi
+  fi
+else
+  log "node/npm not found: the Foxglove npm-client test will be skipped (apt-get install nodejs npm to run it)"
+fi
 log "ready: $VENV (ROS_DOMAIN_ID=$ROS_DOMAIN_ID, discovery LOCALHOST)"
