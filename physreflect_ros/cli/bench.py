@@ -112,7 +112,8 @@ def register(subparsers: Any) -> None:
     sel.add_argument("--params", type=Path, action="append", default=[], metavar="FILE",
                      help="parameter file read after params/<node>.yaml (K, H, temperature, ...), as eval does")
     sel.add_argument("--out", type=Path, default=None,
-                     help="folder for episodes.jsonl, summary.json and labels/ (each oracle episode's labelled states)")
+                     help="folder for episodes.jsonl, summary.json and labels/ (each oracle episode's labelled "
+                          "states); a folder that holds episodes of a study with the same settings resumes it")
     sel.add_argument("--rescore", type=Path, default=None, metavar="DIR",
                      help="run nothing: judge --models' energies (full and ct) on the labels a previous study saved "
                           "in DIR (the same states and candidates)")
@@ -156,18 +157,6 @@ def _rescore(args: argparse.Namespace) -> int:
     return 0
 
 
-def _save_labels(path: Path, ep: Any) -> None:
-    """One oracle episode's labelled states (s_t, the K candidates, E, E of the first step, scores)."""
-    import numpy as np
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    lab = ep.labelled
-    np.savez(path, task=ep.job.task, sim_seed=ep.job.sim_seed, stage=np.array([st.stage for st in lab]),
-             energy=np.stack([st.energy for st in lab]), energy_first=np.stack([st.energy_first for st in lab]),
-             score=np.stack([st.score for st in lab]), state=np.stack([st.state for st in lab]),
-             candidates=np.stack([st.candidates for st in lab]))
-
-
 def run_selection_bench(args: argparse.Namespace) -> int:
     """Run the selection study and print per task: success per mode and E_feas against the oracle's labels."""
     import sys
@@ -176,7 +165,17 @@ def run_selection_bench(args: argparse.Namespace) -> int:
 
     from physreflect_ros.core.errors import ConfigError
     from physreflect_ros.eval.errors import EvalConfigError
-    from physreflect_ros.eval.oracle import MODES, StudyConfig, format_table, run_study, summarize
+    from physreflect_ros.eval.oracle import (
+        MODES,
+        StudyConfig,
+        check_resume,
+        finished_episodes,
+        format_table,
+        label_file,
+        run_study,
+        save_labels,
+        summarize,
+    )
     from physreflect_ros.eval.records import TASKS, jsonable
     from physreflect_ros.eval.runner import parse_names
     from physreflect_ros.graph.params import execution_params
@@ -194,11 +193,22 @@ def run_selection_bench(args: argparse.Namespace) -> int:
         return 2
     out = args.out
     log = None
+    finished: list[Any] = []
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        log = (out / "episodes.jsonl").open("w", encoding="utf-8")
+        # a folder that holds this study's episodes resumes it: an oracle episode costs minutes
+        try:
+            check_resume(out, cfg)
+        except ConfigError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        finished = finished_episodes(out, cfg)
+        if finished:
+            print(f"[bench selection] resuming {out}: {len(finished)} of {len(cfg.jobs())} episodes already run",
+                  file=sys.stderr)
+        log = (out / "episodes.jsonl").open("a", encoding="utf-8")
     t0 = time.perf_counter()
-    bar = tqdm(total=len(cfg.jobs()), desc="bench selection", unit="ep", file=sys.stderr, dynamic_ncols=True)
+    bar = tqdm(total=len(cfg.jobs()), initial=len(finished), desc="bench selection", unit="ep", file=sys.stderr,
+               dynamic_ncols=True)
 
     def on_episode(ep: Any) -> None:
         bar.set_postfix_str(f"{ep.job.task}/{ep.job.mode}", refresh=False)
@@ -207,10 +217,10 @@ def run_selection_bench(args: argparse.Namespace) -> int:
             log.write(json.dumps(ep.summary()) + "\n")
             log.flush()
             if ep.labelled:  # each oracle episode's labels as it ends, so an interrupted study keeps them
-                _save_labels(out / "labels" / f"{ep.job.task}_{ep.job.seed}_{ep.job.episode}.npz", ep)
+                save_labels(label_file(out, ep.job), ep)
 
     try:
-        episodes = run_study(cfg, on_episode)
+        episodes = run_study(cfg, on_episode, finished)
     finally:
         bar.close()
         if log is not None:
@@ -219,7 +229,8 @@ def run_selection_bench(args: argparse.Namespace) -> int:
     summary["config"] = {"tasks": list(tasks), "seed": cfg.seed, "episodes": cfg.episodes, "modes": list(modes),
                          "lookahead": cfg.lookahead, "max_steps": cfg.max_steps, "models": cfg.models,
                          "disturb": cfg.disturb,
-                         "execution": execution, "wall_s": round(time.perf_counter() - t0, 1)}
+                         "execution": execution, "wall_s": round(time.perf_counter() - t0, 1),
+                         "resumed_episodes": len(finished)}
     if out is not None:
         (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2) + "\n")
     if args.json:

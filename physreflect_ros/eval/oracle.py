@@ -28,6 +28,7 @@ pooled, and the mean within-state Spearman correlation of -E with the score.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -316,6 +317,106 @@ class StudyConfig:
         jobs = [OracleJob(t, m, self.seed, e) for m in self.modes for t in self.tasks for e in range(self.episodes)]
         return sorted(jobs, key=lambda j: j.mode != "oracle")
 
+    def identity(self) -> dict[str, Any]:
+        """What decides how a job (task, mode, seed, episode) runs: a study resumed in the same folder must
+        match it (tasks, episodes and modes may differ: finished jobs are kept by name)."""
+        from pathlib import Path
+
+        from physreflect_ros.eval.runner import checkpoint_hashes
+
+        return {"lookahead": self.lookahead, "max_steps": self.max_steps, "disturb": self.disturb,
+                "execution": dict(self.execution), "checkpoints": checkpoint_hashes(Path(self.models), ["full"])}
+
+
+def label_file(folder: Any, job: OracleJob) -> Any:
+    """Where `bench selection --out folder` keeps an oracle episode's labelled states."""
+    from pathlib import Path
+
+    return Path(folder) / "labels" / f"{job.task}_{job.seed}_{job.episode}.npz"
+
+
+def save_labels(path: Any, ep: OracleEpisode) -> None:
+    """One oracle episode's labelled states (s_t, the K candidates, E, E of the first step, scores)."""
+    from pathlib import Path
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    lab = ep.labelled
+    np.savez(path, task=ep.job.task, sim_seed=ep.job.sim_seed, stage=np.array([st.stage for st in lab]),
+             energy=np.stack([st.energy for st in lab]), energy_first=np.stack([st.energy_first for st in lab]),
+             score=np.stack([st.score for st in lab]), state=np.stack([st.state for st in lab]),
+             candidates=np.stack([st.candidates for st in lab]))
+
+
+def _read_label_file(path: Any) -> tuple[str, list[LabelledState]]:
+    with np.load(path) as z:
+        return str(z["task"]), [LabelledState(z["energy"][i], z["energy_first"][i], z["score"][i], int(z["stage"][i]),
+                                              z["state"][i], z["candidates"][i]) for i in range(len(z["score"]))]
+
+
+STUDY_FILE = "study.json"
+
+
+def check_resume(folder: Any, cfg: StudyConfig) -> None:
+    """Refuse to add cfg's episodes to a folder whose study ran with other settings (ConfigError), and
+    write the settings to folder/study.json for the next resume."""
+    from pathlib import Path
+
+    from physreflect_ros.core.errors import ConfigError
+
+    folder = Path(folder)
+    ident = json.loads(json.dumps(cfg.identity()))  # as it reads back
+    path, log = folder / STUDY_FILE, folder / "episodes.jsonl"
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            msg = f"{path} is not a study file: {exc}"
+            raise ConfigError(msg) from None
+        diffs = [f"{k}: {old.get(k)!r} there, {ident[k]!r} now" for k in ident if old.get(k) != ident[k]]
+        if diffs:
+            msg = f"{folder} holds a study run with other settings ({'; '.join(diffs)}); use another --out"
+            raise ConfigError(msg)
+    elif log.is_file() and log.stat().st_size > 0:
+        msg = f"{log} exists but {path} does not; cannot tell how its episodes were run (use another --out)"
+        raise ConfigError(msg)
+    folder.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(ident, indent=2) + "\n", encoding="utf-8")
+
+
+def finished_episodes(folder: Any, cfg: StudyConfig) -> list[OracleEpisode]:
+    """The episodes of cfg an interrupted study in folder already finished (episodes.jsonl, and each oracle
+    episode's labels); an oracle episode whose labels are missing or unreadable is run again."""
+    from pathlib import Path
+
+    log = Path(folder) / "episodes.jsonl"
+    if not log.is_file():
+        return []
+    raw = log.read_bytes()
+    if raw and not raw.endswith(b"\n"):  # a record cut off by the interruption: its episode runs again
+        with log.open("r+b") as f:
+            f.truncate(raw.rfind(b"\n") + 1)
+    wanted = set(cfg.jobs())
+    done: dict[OracleJob, OracleEpisode] = {}
+    for line in log.read_text(encoding="utf-8").splitlines():
+        try:
+            r = json.loads(line)
+            job = OracleJob(r["task"], r["mode"], int(r["seed"]), int(r["episode"]))
+            ep = OracleEpisode(job, bool(r["success"]), bool(r["failed"]), int(r["steps"]), int(r["stages_done"]),
+                               int(r["chosen_nonfirst"]), wall_s=float(r.get("wall_s", 0.0)))
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut off by the interruption
+        if job not in wanted:
+            continue
+        if job.mode == "oracle":
+            try:
+                ep.labelled = _read_label_file(label_file(folder, job))[1]
+            except (OSError, ValueError, KeyError):
+                continue
+            if len(ep.labelled) != int(r.get("labelled_states", len(ep.labelled))):
+                continue
+        done[job] = ep
+    return list(done.values())
+
 
 def _run(args: tuple[OracleJob, StudyConfig]) -> OracleEpisode:
     from physreflect_ros.eval.runner import _controller
@@ -326,10 +427,15 @@ def _run(args: tuple[OracleJob, StudyConfig]) -> OracleEpisode:
                              disturbances=None if cfg.disturb == "none" else cfg.disturb)
 
 
-def run_study(cfg: StudyConfig, on_episode: Callable[[OracleEpisode], None] | None = None) -> list[OracleEpisode]:
-    """Every job of the study, in worker processes when workers > 1."""
-    jobs = cfg.jobs()
-    done: list[OracleEpisode] = []
+def run_study(cfg: StudyConfig, on_episode: Callable[[OracleEpisode], None] | None = None,
+              finished: Sequence[OracleEpisode] = ()) -> list[OracleEpisode]:
+    """Every job of the study not in `finished` (a resumed study), in worker processes when workers > 1;
+    returns the finished ones and the new ones."""
+    skip = {e.job for e in finished}
+    jobs = [j for j in cfg.jobs() if j not in skip]
+    done: list[OracleEpisode] = list(finished)
+    if not jobs:
+        return done
 
     def take(ep: OracleEpisode) -> None:
         done.append(ep)
@@ -411,12 +517,8 @@ def load_labels(folder: Any) -> dict[str, list[LabelledState]]:
         msg = f"no labels under {Path(folder) / 'labels'} (run `physreflect bench selection --out {folder}` first)"
         raise ConfigError(msg)
     for f in files:
-        with np.load(f) as z:
-            task = str(z["task"])
-            for i in range(len(z["score"])):
-                out.setdefault(task, []).append(LabelledState(
-                    z["energy"][i], z["energy_first"][i], z["score"][i], int(z["stage"][i]), z["state"][i],
-                    z["candidates"][i]))
+        task, states = _read_label_file(f)
+        out.setdefault(task, []).extend(states)
     return out
 
 

@@ -112,17 +112,51 @@ def test_oracle_labels_and_episode_on_the_committed_models() -> None:
 def test_labels_round_trip_and_rescore(tmp_path: Path) -> None:
     if not (ROOT / "models" / "full" / "checkpoint.pt").is_file():
         pytest.skip("the committed models are missing")
-    from physreflect_ros.cli.bench import _save_labels
     from physreflect_ros.core.controller import ExecutionConfig
-    from physreflect_ros.eval.oracle import load_labels, rescore
+    from physreflect_ros.eval.oracle import load_labels, rescore, save_labels
     from physreflect_ros.graph.factory import load_controller
 
     ctrl = load_controller(ROOT / "models", ExecutionConfig(variant="no_reflection", k=3))
     ep = run_study_episode(OracleJob("shelf_insert", "oracle", 2, 0), ctrl, lookahead=2, max_steps=3)
-    _save_labels(tmp_path / "labels" / "x.npz", ep)
+    save_labels(tmp_path / "labels" / "x.npz", ep)
     back = load_labels(tmp_path)["shelf_insert"]
     assert len(back) == 3 and np.array_equal(back[0].score, ep.labelled[0].score)
     again = rescore(back, ctrl.scorer)
     assert np.allclose(again[0].energy, ep.labelled[0].energy), "the same scorer gives the same energies"
     with pytest.raises(ConfigError, match="no labels"):
         load_labels(tmp_path / "empty")
+
+
+def test_a_study_resumes_in_its_folder_and_refuses_other_settings(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    if not (ROOT / "models" / "full" / "checkpoint.pt").is_file():
+        pytest.skip("the committed models are missing")
+    import json
+
+    from physreflect_ros.cli.main import main
+
+    out = tmp_path / "study"
+    base = ["bench", "selection", "--tasks", "shelf_insert", "--seed", "3", "--modes", "base,oracle", "--lookahead",
+            "1", "--max-steps", "2", "--workers", "1", "--models", str(ROOT / "models"), "--out", str(out), "--json"]
+    assert main([*base, "--episodes", "1"]) == 0
+    first = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(first) == 2 and (out / "labels" / "shelf_insert_3_0.npz").is_file()
+    capsys.readouterr()
+    # more episodes in the same folder: the two finished ones are kept, only the new ones run
+    assert main([*base, "--episodes", "2"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    lines = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(lines) == 4 and lines[:2] == first and {r["episode"] for r in lines[2:]} == {1}
+    assert summary["config"]["resumed_episodes"] == 2 and summary["tasks"]["all"]["oracle"]["n"] == 2
+    assert summary["tasks"]["all"]["energy_vs_labels"]["states"] == 4, "the resumed oracle episode's labels count"
+    # a record cut off mid-write by an interruption: dropped, and its episode runs again
+    log = out / "episodes.jsonl"
+    log.write_text(log.read_text()[:-20])
+    assert main([*base, "--episodes", "2"]) == 0
+    again = [json.loads(x) for x in log.read_text().splitlines()]
+    assert len(again) == 4 and again[:3] == lines[:3] and capsys.readouterr().out
+    # other settings in the same folder: refused, nothing written
+    assert main([*base[:9], "2", *base[10:], "--episodes", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "holds a study run with other settings" in err and "lookahead: 1 there, 2 now" in err, err
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 4
