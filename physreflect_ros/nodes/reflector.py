@@ -79,6 +79,9 @@ class ReflectorNode(DecisionNode):
         self.segments = {k: v for k, v in self.segments.items() if k[0] == keep}
         self.reports = {k: v for k, v in self.reports.items() if k[0] == keep}
         self.states = {k: v for k, v in self.states.items() if k[0] == keep}
+        # steps of earlier episodes can never be emitted again: without this the set grew by one entry
+        # per step for the life of the node (the soak's slow RSS growth)
+        self.done_steps = {k for k in self.done_steps if k[0] == keep}
         # segments, reports and states of this episode can arrive before its START status; _try
         # ignored them then, so the steps they complete are emitted now (else the sampler, which waits
         # for step t's Transition before sampling t + 1, and with it the whole episode would stall)
