@@ -33,13 +33,22 @@ def register(subparsers: Any) -> None:
     plot.add_argument("--json", action="store_true", help="print JSON")
     plot.set_defaults(func=_plot)
 
-    exp = sub.add_parser("export", help="one topic as CSV or Parquet (one row per message, fields flattened)",
+    exp = sub.add_parser("export", help="one topic as CSV or Parquet, or the episodes as a LeRobotDataset",
                          description="Export one topic: log_time_ns, then every field flattened with dots; "
-                                     "sequences are list columns (Parquet) or JSON lists (CSV).")
+                                     "sequences are list columns (Parquet) or JSON lists (CSV). With --format "
+                                     "lerobot: every episode (one frame per decision step, camera images as "
+                                     "video) as a LeRobotDataset v3.0 folder, which LeRobotDataset(repo_id, "
+                                     "root=OUT) loads; PATH may also be a folder of bags.")
     exp.add_argument("path", type=Path, help="bag folder or .mcap file")
-    exp.add_argument("--topic", required=True, help="topic, e.g. /physreflect/energy")
-    exp.add_argument("--format", choices=("csv", "parquet"), default="csv", help="output format (default csv)")
-    exp.add_argument("--out", type=Path, default=None, help="output file (default <bag>_<topic>.<format>)")
+    exp.add_argument("--topic", default=None, help="topic, e.g. /physreflect/energy (csv and parquet)")
+    exp.add_argument("--format", choices=("csv", "parquet", "lerobot"), default="csv",
+                     help="output format (default csv)")
+    exp.add_argument("--out", type=Path, default=None,
+                     help="output file (default <bag>_<topic>.<format>); lerobot: a new folder (default <bag>_lerobot)")
+    exp.add_argument("--fps", type=int, default=None,
+                     help="lerobot: frames per second (default 10 / execute_steps: the policy acts at 10 Hz)")
+    exp.add_argument("--vcodec", choices=("libsvtav1", "h264"), default="libsvtav1",
+                     help="lerobot: video codec of the camera images (default libsvtav1, AV1 as LeRobot writes)")
     exp.add_argument("--json", action="store_true", help="print JSON")
     exp.set_defaults(func=_export)
 
@@ -172,6 +181,12 @@ def _export(args: argparse.Namespace) -> int:
     from physreflect_ros.bag.errors import BagError
     from physreflect_ros.bag.export import export_topic
 
+    if args.format == "lerobot":
+        return _export_lerobot(args)
+    if args.topic is None:
+        print(f"error: --format {args.format} exports one topic: pass --topic (`physreflect bag info "
+              f"{args.path}` lists them)", file=sys.stderr)
+        return 2
     try:
         res = export_topic(args.path, args.topic, args.format, args.out)
     except BagError as exc:
@@ -182,6 +197,27 @@ def _export(args: argparse.Namespace) -> int:
     else:
         print(f"wrote {res['out']}: {res['rows']} rows of {res['topic']}, {len(res['columns'])} columns"
               + (f"; bag damaged: {res['damage']}" if res["damage"] else ""))
+    return 0
+
+
+def _export_lerobot(args: argparse.Namespace) -> int:
+    from physreflect_ros.bag.errors import BagError
+    from physreflect_ros.bag.lerobot import LeRobotConfig, export_lerobot, summary_lines
+
+    out = args.out
+    if out is None:
+        base = args.path if args.path.is_dir() else args.path.parent
+        out = base.parent / f"{base.name}_lerobot"
+    try:
+        rep = export_lerobot([args.path], out, LeRobotConfig(fps=args.fps, vcodec=args.vcodec),
+                             progress=not args.json)
+    except BagError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(rep.as_dict(), indent=2))
+    else:
+        print("\n".join(summary_lines(rep)))
     return 0
 
 
