@@ -57,6 +57,7 @@ ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 IMAGE_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8")
 IMAGE_STATS_FRAMES = 64  # frames sampled per episode for image stats (LeRobot samples too)
+MB = 1024 * 1024  # bytes of the *_size_in_mb limits (a module constant, so a test can make files roll over)
 
 TRANSITION = "physreflect_msgs/msg/Transition"
 ACTION_SEGMENT = "physreflect_msgs/msg/ActionSegment"
@@ -173,9 +174,14 @@ def camera_key(topic: str) -> str:
     return f"observation.images.{name}"
 
 
-_KEPT = ("step_id", "execute_steps", "s_t", "actions", "commanded_actions", "delta_norm", "tau_delta", "energy",
-         "tau_e", "feasible", "attempts", "discrepancy", "reflection_triggered", "new_guidance_token", "instruction",
-         "guidance_token", "stage_index", "stage_advanced", "success", "done", "clamped", "layout_digest")
+# the Transition fields a frame is made of, and what a bag recorded before a field existed gets instead
+_KEPT: dict[str, Any] = {
+    "step_id": 0, "execute_steps": 1, "s_t": (), "actions": (), "commanded_actions": (), "delta_norm": float("nan"),
+    "tau_delta": float("nan"), "energy": float("nan"), "tau_e": float("nan"), "feasible": True, "attempts": 1,
+    "discrepancy": False, "reflection_triggered": False, "new_guidance_token": "", "instruction": "",
+    "guidance_token": "", "stage_index": 0, "stage_advanced": False, "success": False, "done": False,
+    "clamped": False, "layout_digest": "",
+}
 
 
 def _scan_bag(path: Path, progress: Callable[[int], None] | None) -> _BagScan:
@@ -193,6 +199,8 @@ def _scan_bag(path: Path, progress: Callable[[int], None] | None) -> _BagScan:
             msg: Any = store_for(m).deserialize_cdr(m.data, m.typename)
         except Exception:  # one malformed message: counted, the rest of the bag still counts
             scan.undecodable += 1
+            if m.typename == IMAGE_TYPE:  # it keeps its place: pass 2 numbers the topic's images the same way
+                _refuse(scan, m.topic, "undecodable message")
             continue
         if m.typename == IMAGE_TYPE:
             _scan_image(scan, m.topic, msg)
@@ -205,7 +213,7 @@ def _scan_bag(path: Path, progress: Callable[[int], None] | None) -> _BagScan:
         if m.typename == TRANSITION:
             step = int(msg.step_id)
             if step not in ep.steps:  # a repeat (a re-sent record) keeps the first
-                rec = {k: getattr(msg, k) for k in _KEPT}
+                rec = {k: getattr(msg, k, default) for k, default in _KEPT.items()}
                 rec["stamp_ns"] = _stamp(msg)
                 ep.steps[step] = rec
             ep.task = ep.task or str(msg.task)
@@ -238,10 +246,21 @@ def _scan_bag(path: Path, progress: Callable[[int], None] | None) -> _BagScan:
     return scan
 
 
-def _scan_image(scan: _BagScan, topic: str, msg: Any) -> None:
+def _camera(scan: _BagScan, topic: str) -> _Camera:
     cam = scan.cameras.get(topic)
     if cam is None:
         cam = scan.cameras[topic] = _Camera(topic, camera_key(topic))
+    return cam
+
+
+def _refuse(scan: _BagScan, topic: str, why: str) -> None:
+    cam = _camera(scan, topic)
+    cam.refused[why] += 1
+    cam.stamps.append(-1)
+
+
+def _scan_image(scan: _BagScan, topic: str, msg: Any) -> None:
+    cam = _camera(scan, topic)
     h, w, enc, step, size = int(msg.height), int(msg.width), str(msg.encoding), int(msg.step), len(msg.data)
     why = ""
     if enc not in IMAGE_ENCODINGS:
@@ -253,8 +272,7 @@ def _scan_image(scan: _BagScan, topic: str, msg: Any) -> None:
     elif h % 2 or w % 2:
         why = f"size {w}x{h} is odd (yuv420p video needs an even width and height)"
     if why:
-        cam.refused[why] += 1
-        cam.stamps.append(-1)
+        _refuse(scan, topic, why)
         return
     cam.height, cam.width = h, w
     cam.stamps.append(_stamp(msg))
@@ -407,7 +425,7 @@ class _RollingParquet:
 
     def __init__(self, root: Path, template: str, schema: Any, limit_mb: int, chunks_size: int) -> None:
         self.root, self.template, self.schema = root, template, schema
-        self.limit = limit_mb * 1024 * 1024
+        self.limit = limit_mb * MB
         self.chunks_size = chunks_size
         self.chunk, self.file, self.bytes = 0, 0, 0
         self.writer: Any = None
@@ -456,7 +474,7 @@ class _VideoWriter:
 
     def begin_episode(self) -> tuple[int, int, float]:
         """(chunk, file, from_timestamp s) of the episode about to start, rolling over a full file first."""
-        if self.container is not None and self.bytes >= self.cfg.video_files_size_in_mb * 1024 * 1024:
+        if self.container is not None and self.bytes >= self.cfg.video_files_size_in_mb * MB:
             self._close()
             self.chunk, self.file = _next_file(self.chunk, self.file, self.cfg.chunks_size)
         if self.container is None:
@@ -914,7 +932,7 @@ def _write_meta(root: Path, feats: dict[str, dict[str, Any]], *, fps: int, cfg: 
         ep_rows.append(r)
     schema = pa.Table.from_pylist(ep_rows).schema
     # a row's size does not depend on the indices it carries: place every row first, then write each file once
-    limit, used, chunk, file = cfg.data_files_size_in_mb * 1024 * 1024, 0, 0, 0
+    limit, used, chunk, file = cfg.data_files_size_in_mb * MB, 0, 0, 0
     groups: dict[tuple[int, int], list[dict[str, Any]]] = {}
     for r in ep_rows:
         nbytes = int(pa.Table.from_pylist([r], schema=schema).nbytes)

@@ -62,8 +62,8 @@ def expected_image(episode: int, step: int) -> np.ndarray:
     return px
 
 
-def write_bag(path: Path, images: bool = True) -> dict[int, list[dict[str, Any]]]:
-    """The test bag; returns the Transitions written per episode id."""
+def write_bag(path: Path, images: bool = True, bad_images: bool = False) -> dict[int, list[dict[str, Any]]]:
+    """The test bag (`bad_images`: a malformed image right before each command too); its Transitions by episode."""
     recs: dict[int, list[dict[str, Any]]] = {}
     for k, eid in enumerate(EPISODES):
         got: list[dict[str, Any]] = []
@@ -82,6 +82,9 @@ def write_bag(path: Path, images: bool = True) -> dict[int, list[dict[str, Any]]
                 base = start + (t + 1) * STEP_NS
                 if images and t != NO_IMAGE_STEP:
                     w.write_plain(CAMERA, "sensor_msgs/msg/Image", _image(base + 5 * MS, colour(eid, t)), base + 5 * MS)
+                if bad_images:
+                    bad = _image(base + 7 * MS, colour(eid, t, after=True)) | {"encoding": "mono16"}
+                    w.write_plain(CAMERA, "sensor_msgs/msg/Image", bad, base + 7 * MS)
                 w.write_plain("/physreflect/action_segment", "ActionSegment",
                               {"header": header(base + 10 * MS), "episode_id": eid, "step_id": t}, base + 10 * MS)
                 if images:
@@ -228,15 +231,18 @@ def test_h264_and_a_bag_without_images(tmp_path: Path) -> None:
     assert info["video_path"] is None and not any(f["dtype"] == "video" for f in info["features"].values())
     assert rep.cameras == {} and info["total_frames"] == sum(len(r) for r in recs.values())
     assert not (tmp_path / "ds" / "videos").exists()
-    # and with images in h264: the same frames, another codec
+    # and with images in h264, malformed ones among them: the same frames, another codec, the bad ones counted
     bag2 = tmp_path / "img"
-    write_bag(bag2)
-    export_lerobot([bag2], tmp_path / "ds264", LeRobotConfig(vcodec="h264"))
+    write_bag(bag2, bad_images=True)
+    rep = export_lerobot([bag2], tmp_path / "ds264", LeRobotConfig(vcodec="h264"))
+    assert rep.skipped == {f"image on {CAMERA}: encoding 'mono16' (not one of rgb8, bgr8, rgba8, bgra8)": 2 * STEPS}
     info = json.loads((tmp_path / "ds264" / "meta" / "info.json").read_text())
     assert info["features"]["observation.images.overhead"]["info"]["video.codec"] == "h264"
     _, imgs = _decode(tmp_path / "ds264" / "videos" / "observation.images.overhead" / "chunk-000" / "file-000.mp4")
     assert len(imgs) == 2 * STEPS
-    assert np.abs(imgs[STEPS + 2].astype(int) - expected_image(EPISODES[1], 2).astype(int)).mean() < 6
+    for k in range(2 * STEPS):
+        want = expected_image(EPISODES[k // STEPS], k % STEPS).astype(int)
+        assert np.abs(imgs[k].astype(int) - want).mean() < 6, f"frame {k}"
 
 
 def test_reference_bag_through_the_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -296,3 +302,37 @@ def test_bad_settings_are_named(kwargs: dict[str, Any], says: str) -> None:
 ])
 def test_camera_keys(topic: str, key: str) -> None:
     assert camera_key(topic) == key
+
+
+def test_a_folder_of_bags_with_files_rolling_over(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import physreflect_ros.bag.lerobot as lr
+
+    recs = {}
+    for name in ("a", "b"):
+        recs[name] = write_bag(tmp_path / "bags" / name)
+    monkeypatch.setattr(lr, "MB", 100)  # "1 MB" = 100 bytes: one episode fills a file
+    out = tmp_path / "ds"
+    rep = export_lerobot([tmp_path / "bags"], out, LeRobotConfig(vcodec="h264", chunks_size=2,
+                                                                 data_files_size_in_mb=1, video_files_size_in_mb=1))
+    assert rep.episodes == 4 and rep.frames == 4 * STEPS
+    eps = _episodes(out)
+    assert [e["episode_index"] for e in eps] == [0, 1, 2, 3]
+    assert [Path(e["physreflect/bag"]).name for e in eps] == ["a", "a", "b", "b"]
+    # chunks of 2 files: file-000, file-001, then chunk-001/file-000 ...
+    assert [(e["data/chunk_index"], e["data/file_index"]) for e in eps] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    data = _data(out)
+    assert data["index"] == list(range(4 * STEPS)) and data["episode_index"] == sorted(data["episode_index"])
+    key = camera_key(CAMERA)
+    files = {(e[f"videos/{key}/chunk_index"], e[f"videos/{key}/file_index"]) for e in eps}
+    assert len(files) > 1  # the videos rolled over too
+    for e, eid in zip(eps, [*EPISODES, *EPISODES], strict=True):
+        rows = pq.read_table(out / "data" / f"chunk-{e['data/chunk_index']:03d}" /
+                             f"file-{e['data/file_index']:03d}.parquet").to_pydict()
+        mine = [i for i, x in enumerate(rows["episode_index"]) if x == e["episode_index"]]
+        assert len(mine) == e["length"] == STEPS  # the episode's rows are in the file its row names
+        video = out / "videos" / key / f"chunk-{e[f'videos/{key}/chunk_index']:03d}" / \
+            f"file-{e[f'videos/{key}/file_index']:03d}.mp4"
+        times, imgs = _decode(video)
+        for t in range(STEPS):
+            k = int(np.argmin(np.abs(np.asarray(times) - (e[f"videos/{key}/from_timestamp"] + t / 10.0))))
+            assert np.abs(imgs[k].astype(int) - expected_image(eid, t).astype(int)).mean() < 6
