@@ -1014,7 +1014,7 @@ class _Progress:
 def summary_lines(rep: ExportReport) -> list[str]:
     """What the CLI prints: totals, cameras, what was left out and where a damaged bag stopped."""
     out = [f"wrote {rep.out}: LeRobotDataset {CODEBASE_VERSION}, {rep.episodes} episodes, {rep.frames} frames at "
-           f"{rep.fps} fps, {rep.tasks} tasks"]
+           f"{rep.fps} fps, {rep.tasks} task{'' if rep.tasks == 1 else 's'}"]
     for key, c in rep.cameras.items():
         age = "" if c["age_s_median"] is None else f", median age {c['age_s_median']:.3f} s"
         out.append(f"  {key} from {c['topic']}: {c['size'][0]}x{c['size'][1]}, {c['distinct_images']} distinct images "
