@@ -15,6 +15,9 @@ and this script rewrites what is between the markers from the committed files NA
   status          the figures of the status line: results/main and results/disturb_push (full vs
                   base), models/full/metrics.json (what a discrepancy flag means), models/reflector/
                   metrics.json (Phase II)
+  bench           the graph's reliability and scale-out figures: results/bench/soak.json (`physreflect
+                  bench soak --json`) and results/bench/parallel_main.json (`physreflect bench parallel
+                  --json` on the main table)
 
     python scripts/readme_tables.py           rewrite the blocks of README.md
     python scripts/readme_tables.py --check   exit 1, with a diff, when a block differs from the reports
@@ -197,12 +200,37 @@ def render_status(root: Path) -> str:
     return "\n".join(wrap(line, "  ") for line in lines) + "\n"
 
 
+def render_bench(root: Path) -> str:
+    soak_rel, par_rel = "results/bench/soak.json", "results/bench/parallel_main.json"
+    soak, par = load_json(root, soak_rel), load_json(root, par_rel)
+    res = _field(soak, soak_rel, "result")
+    mem = _field(res, soak_rel, "memory")
+    growth = {n: m["growth_mb_per_h"] for n, m in mem.items() if m.get("growth_mb_per_h") is not None}
+    worst = max(growth, key=lambda n: growth[n]) if growth else "none"
+    rss = ", ".join(f"{n} {growth[n]:+.1f}" for n in sorted(growth))
+    pres = _field(par, par_rel, "result")
+    same = "identical" if pres["identical_records"] else "NOT identical"
+    lines = [
+        f"- [{soak_rel}]({soak_rel}), `{soak['command']}`: {res['episodes']} episodes in "
+        f"{res['wall_s'] / 60:.0f} min through one recorded graph, {res['hangs']} hangs, {res['messages']} "
+        f"messages recorded and {res['lost']} lost; RSS growth after warm-up, MB per hour: {rss} (largest: "
+        f"{worst}).",
+        f"- [{par_rel}]({par_rel}), `{par['command']}`: the main table's {pres['episodes']} episodes on a "
+        f"local {pres['ray_cpus']}-CPU Ray instance in {pres['ray_wall_s']:.0f} s against {pres['local_wall_s']:.0f} "
+        f"s on {pres['local_workers']} local workers ({pres['ratio_ray_to_local']:.2f}x), episode records "
+        f"{same}.",
+    ]
+    return "\n".join(wrap(line, "  ") for line in lines) + "\n"
+
+
 def renderer(name: str) -> Callable[[Path], str]:
     if name == "status":
         return render_status
+    if name == "bench":
+        return render_bench
     if re.fullmatch(r"results/[A-Za-z0-9_.-]+", name):
         return lambda root: render_results(root, name)
-    msg = f"unknown generated block {name!r} (known: 'results/<dir>', 'status')"
+    msg = f"unknown generated block {name!r} (known: 'results/<dir>', 'status', 'bench')"
     raise ReadmeError(msg)
 
 
