@@ -341,10 +341,14 @@ def save_labels(path: Any, ep: OracleEpisode) -> None:
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     lab = ep.labelled
+    if any(st.state is None or st.candidates is None for st in lab):
+        msg = "labelled states without s_t or candidates cannot be saved (they could not be rescored)"
+        raise ValueError(msg)
+    states = [st.state for st in lab if st.state is not None]
+    cands = [st.candidates for st in lab if st.candidates is not None]
     np.savez(path, task=ep.job.task, sim_seed=ep.job.sim_seed, stage=np.array([st.stage for st in lab]),
              energy=np.stack([st.energy for st in lab]), energy_first=np.stack([st.energy_first for st in lab]),
-             score=np.stack([st.score for st in lab]), state=np.stack([st.state for st in lab]),
-             candidates=np.stack([st.candidates for st in lab]))
+             score=np.stack([st.score for st in lab]), state=np.stack(states), candidates=np.stack(cands))
 
 
 def _read_label_file(path: Any) -> tuple[str, list[LabelledState]]:
