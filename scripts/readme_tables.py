@@ -15,9 +15,9 @@ and this script rewrites what is between the markers from the committed files NA
   status          the figures of the status line: results/main and results/disturb_push (full vs
                   base), models/full/metrics.json (what a discrepancy flag means), models/reflector/
                   metrics.json (Phase II)
-  bench           the graph's reliability and scale-out figures: results/bench/soak.json (`physreflect
-                  bench soak --json`) and results/bench/parallel_main.json (`physreflect bench parallel
-                  --json` on the main table)
+  bench           the graph's reliability and scale-out figures: bench/soak.json (`physreflect
+                  bench soak --json`) and bench/parallel_main.json (`physreflect bench parallel
+                  --json` on the main table); measurements of the software, so not pipeline stages
 
     python scripts/readme_tables.py           rewrite the blocks of README.md
     python scripts/readme_tables.py --check   exit 1, with a diff, when a block differs from the reports
@@ -201,7 +201,7 @@ def render_status(root: Path) -> str:
 
 
 def render_bench(root: Path) -> str:
-    soak_rel, par_rel = "results/bench/soak.json", "results/bench/parallel_main.json"
+    soak_rel, par_rel = "bench/soak.json", "bench/parallel_main.json"
     soak, par = load_json(root, soak_rel), load_json(root, par_rel)
     res = _field(soak, soak_rel, "result")
     mem = _field(res, soak_rel, "memory")
