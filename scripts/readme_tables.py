@@ -208,12 +208,14 @@ def render_bench(root: Path) -> str:
     growth = {n: m["growth_mb_per_h"] for n, m in mem.items() if m.get("growth_mb_per_h") is not None}
     worst = max(growth, key=lambda n: growth[n]) if growth else "none"
     rss = ", ".join(f"{n} {growth[n]:+.1f}" for n in sorted(growth))
+    # the recorder's own counts, or an independent count of the bag where the soak recorded them
+    counted = soak.get("bag_check") or res
     pres = _field(par, par_rel, "result")
     same = "identical" if pres["identical_records"] else "NOT identical"
     lines = [
         f"- [{soak_rel}]({soak_rel}), `{soak['command']}`: {res['episodes']} episodes in "
-        f"{res['wall_s'] / 60:.0f} min through one recorded graph, {res['hangs']} hangs, {res['messages']} "
-        f"messages recorded and {res['lost']} lost; RSS growth after warm-up, MB per hour: {rss} (largest: "
+        f"{res['wall_s'] / 60:.0f} min through one recorded graph, {res['hangs']} hangs, {counted['messages']} "
+        f"messages recorded and {counted['lost']} lost; RSS growth after warm-up, MB per hour: {rss} (largest: "
         f"{worst}).",
         f"- [{par_rel}]({par_rel}), `{par['command']}`: the main table's {pres['episodes']} episodes on a "
         f"local {pres['ray_cpus']}-CPU Ray instance in {pres['ray_wall_s']:.0f} s against {pres['local_wall_s']:.0f} "
