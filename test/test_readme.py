@@ -23,6 +23,8 @@ SOURCES = (
     "results/disturb_push/results.json",
     "models/full/metrics.json",
     "models/reflector/metrics.json",
+    "bench/soak.json",
+    "bench/parallel_main.json",
 )
 
 
