@@ -3,12 +3,6 @@
 Without ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, DDS multicasts discovery on the machine's network
 interfaces; with it, discovery is unicast on 127.0.0.1 and nothing leaves loopback. A distinct
 ROS_DOMAIN_ID per run keeps parallel runs (tests, CI, a user's second terminal) from cross-talking.
-
-Fast DDS's shared-memory transport is left out (FASTDDS_BUILTIN_TRANSPORTS=UDPv4, unless the user
-chose transports): a process killed with SIGKILL leaves its segments in /dev/shm, and a participant
-created later could spin a core in its `dds.asyn` thread before the node logged a line, seen as a
-graph test that never started (eProsima/Fast-DDS#2398, #5053). Our messages are small, so UDP on
-loopback costs little.
 """
 
 from __future__ import annotations
@@ -18,7 +12,6 @@ from collections.abc import Mapping, MutableMapping
 
 DISCOVERY_VAR = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 DOMAIN_VAR = "ROS_DOMAIN_ID"
-TRANSPORTS_VAR = "FASTDDS_BUILTIN_TRANSPORTS"
 # Fast DDS maps domain ids to UDP ports 7400 + 250*id; above 101 the ports collide with the
 # ephemeral range on Linux, so ROS 2 documents 0..101 as the safe range.
 MAX_DOMAIN_ID = 101
@@ -60,8 +53,6 @@ def ros_env(
     env[DISCOVERY_VAR] = "LOCALHOST"
     # ROS_LOCALHOST_ONLY is deprecated in Jazzy and conflicts with the range variable when both are set
     env.pop("ROS_LOCALHOST_ONLY", None)
-    if not env.get(TRANSPORTS_VAR):
-        env[TRANSPORTS_VAR] = "UDPv4"
     if domain_id is not None:
         env[DOMAIN_VAR] = str(parse_domain_id(domain_id))
     elif DOMAIN_VAR in env and env[DOMAIN_VAR] != "":
@@ -80,5 +71,4 @@ def apply_ros_env(
     target.pop("ROS_LOCALHOST_ONLY", None)
     target[DISCOVERY_VAR] = env[DISCOVERY_VAR]
     target[DOMAIN_VAR] = env[DOMAIN_VAR]
-    target[TRANSPORTS_VAR] = env[TRANSPORTS_VAR]
     return int(env[DOMAIN_VAR])

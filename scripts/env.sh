@@ -6,8 +6,6 @@ if [ -z "${ROS_DOMAIN_ID:-}" ]; then
   # 10..99 derived from this shell's PID; 0 stays free for the user's own graph
   export ROS_DOMAIN_ID=$(( 10 + $$ % 90 ))
 fi
-# no Fast DDS shared memory: segments left by a SIGKILLed node could hang a later participant
-export FASTDDS_BUILTIN_TRANSPORTS=${FASTDDS_BUILTIN_TRANSPORTS:-UDPv4}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 # Ray (eval --ray): never send usage statistics anywhere
 export RAY_USAGE_STATS_ENABLED=0

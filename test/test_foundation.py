@@ -20,9 +20,6 @@ def test_ros_env_forces_loopback_and_keeps_an_explicit_domain() -> None:
     assert env["ROS_DOMAIN_ID"] == "17"
     assert "ROS_LOCALHOST_ONLY" not in env
     assert ros_env(base={"ROS_DOMAIN_ID": "5"})["ROS_DOMAIN_ID"] == "5"
-    # no Fast DDS shared memory unless the user chose the transports (rosenv's docstring says why)
-    assert ros_env(base={})["FASTDDS_BUILTIN_TRANSPORTS"] == "UDPv4"
-    assert ros_env(base={"FASTDDS_BUILTIN_TRANSPORTS": "LARGE_DATA"})["FASTDDS_BUILTIN_TRANSPORTS"] == "LARGE_DATA"
     assert 10 <= int(ros_env(base={})["ROS_DOMAIN_ID"]) < 100
 
 
