@@ -145,9 +145,11 @@ class _Graph:
         return (self.launcher.log_dir / f"{name}.log").read_text()
 
     def __exit__(self, *exc: object) -> None:
+        # the graph first (SIGINT, then SIGKILL after its bound): a node spinning in Fast DDS after a
+        # peer was SIGKILLed then cannot hold up this process's own DDS shutdown (docs/experiments.md)
+        self.launcher.stop()
         self.client.destroy_node()
         rclpy.try_shutdown()
-        self.launcher.stop()
 
 
 def _start(client: EpisodeClient, episode: int, seed: int, max_steps: int) -> None:
