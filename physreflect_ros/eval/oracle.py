@@ -341,11 +341,13 @@ def save_labels(path: Any, ep: OracleEpisode) -> None:
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     lab = ep.labelled
-    if any(st.state is None or st.candidates is None for st in lab):
-        msg = "labelled states without s_t or candidates cannot be saved (they could not be rescored)"
-        raise ValueError(msg)
-    states = [st.state for st in lab if st.state is not None]
-    cands = [st.candidates for st in lab if st.candidates is not None]
+    states, cands = [], []
+    for st in lab:
+        if st.state is None or st.candidates is None:
+            msg = "labelled states without s_t or candidates cannot be saved (they could not be rescored)"
+            raise ValueError(msg)
+        states.append(st.state)
+        cands.append(st.candidates)
     np.savez(path, task=ep.job.task, sim_seed=ep.job.sim_seed, stage=np.array([st.stage for st in lab]),
              energy=np.stack([st.energy for st in lab]), energy_first=np.stack([st.energy_first for st in lab]),
              score=np.stack([st.score for st in lab]), state=np.stack(states), candidates=np.stack(cands))
@@ -397,18 +399,19 @@ def finished_episodes(folder: Any, cfg: StudyConfig) -> list[OracleEpisode]:
         return []
     raw = log.read_bytes()
     if raw and not raw.endswith(b"\n"):  # a record cut off by the interruption: its episode runs again
+        raw = raw[: raw.rfind(b"\n") + 1]
         with log.open("r+b") as f:
-            f.truncate(raw.rfind(b"\n") + 1)
+            f.truncate(len(raw))
     wanted = set(cfg.jobs())
     done: dict[OracleJob, OracleEpisode] = {}
-    for line in log.read_text(encoding="utf-8").splitlines():
+    for line in raw.decode("utf-8").splitlines():
         try:
             r = json.loads(line)
             job = OracleJob(r["task"], r["mode"], int(r["seed"]), int(r["episode"]))
             ep = OracleEpisode(job, bool(r["success"]), bool(r["failed"]), int(r["steps"]), int(r["stages_done"]),
                                int(r["chosen_nonfirst"]), wall_s=float(r.get("wall_s", 0.0)))
         except (ValueError, KeyError, TypeError):
-            continue  # a line cut off by the interruption
+            continue  # not a record of this study's format
         if job not in wanted:
             continue
         if job.mode == "oracle":
