@@ -21,6 +21,12 @@ arm_driver:
     camera_rate_hz: 0.0
     # camera image width and height (px) [16, 1024]
     camera_size: 128
+    # render the RGB-D camera with every observation (for perception: camera)
+    rgbd: false
+    # RGB-D image width (px) [16, 1280]
+    rgbd_width: 960
+    # RGB-D image height (px) [16, 960]
+    rgbd_height: 720
     # put the simulator state before each step into StepReport (replay)
     record_sim_state: true
     # command interface: native (ActionSegment to the simulator's controller) or trajectory (JointTrajectory in, joint_states + wrench out, as a real robot behind trajectory_bridge) (one of: native, trajectory)

@@ -5,6 +5,7 @@
   replay     replay's transitions/s against a bare rosbags read of the same bags (also: replay --bench)
   parallel   one eval on local workers and on Ray: wall times, their ratio, identical records
   selection  the outcome oracle over the policy's candidates: the headroom of any verifier
+  perception the camera's object poses against the simulator's truth: error, lost objects, cost per frame
 
 `bench graph`:
 
@@ -30,13 +31,24 @@ from typing import Any
 from physreflect_ros.cli import module_doc
 from physreflect_ros.cli.levels import LEVEL_NAMES
 
+PERCEPTION_DOC = """The camera estimate against the simulator's truth: pose error, lost objects and per-frame cost.
+
+Runs the noisy scripted expert (grasps, carries, drops and re-grasps) with camera perception and
+compares, at every control step, each tracked object's estimate with its body pose in MuJoCo:
+position error (mm) and orientation error (the angle of R_est^T R_true, degrees), split by the
+track's status (fresh: the object is in view and detected; held: carried by the gripper out of
+sight; occluded: its last pose). The cost per frame is split into rendering (the simulator's part,
+which a real camera does for free) and detection + estimation + tracking (what a robot cell runs).
+"""  # here, not in sim.camera_bench: importing that loads MuJoCo
+
 
 def register(subparsers: Any) -> None:
     """Add the `bench` subcommand and its benchmarks."""
     from physreflect_ros.cli import replay
     from physreflect_ros.core import bench as energy_bench
 
-    p = subparsers.add_parser("bench", help="benchmarks that print figures (graph, energy, replay, parallel, oracle)",
+    p = subparsers.add_parser("bench", help="benchmarks that print figures (graph, energy, replay, parallel, oracle, "
+                              "perception)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="bench_command", metavar="SUBCOMMAND")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -119,6 +131,19 @@ def register(subparsers: Any) -> None:
                           "in DIR (the same states and candidates)")
     sel.add_argument("--json", action="store_true", help="print the summary as JSON")
     sel.set_defaults(func=run_selection_bench)
+    pc = sub.add_parser(
+        "perception", help="camera object poses against the simulator's truth: error, lost share, cost per frame",
+        description=PERCEPTION_DOC,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    pc.add_argument("--tasks", default="all", help="comma list of tasks, or 'all' (default)")
+    pc.add_argument("--episodes", type=int, default=3, help="noisy-expert episodes per task (default 3)")
+    pc.add_argument("--seed", type=int, default=555, help="scene seed (default 555, a development seed)")
+    pc.add_argument("--size", default="960x720", help="camera width x height in pixels (default 960x720)")
+    pc.add_argument("--depth-noise", type=float, default=0.0,
+                    help="depth noise std in metres at 1 m, growing with z^2 (a RealSense D435 is about 0.002)")
+    pc.add_argument("--shadows", action="store_true", help="render shadows and reflections (slower)")
+    pc.add_argument("--json", action="store_true", help="print the figures as JSON")
+    pc.set_defaults(func=run_perception_bench)
 
 
 def _rescore(args: argparse.Namespace) -> int:
@@ -599,3 +624,44 @@ def _with_monitor(args: argparse.Namespace, seeds: list[int], client: Any, launc
         "monitor_cpu_s": cpu_mon,
         "monitor_exit_code": proc.returncode,
     }
+
+
+def run_perception_bench(args: argparse.Namespace) -> int:
+    """Per task: the camera estimate's pose error (in view and held), lost share and per-frame cost."""
+    import sys
+
+    from physreflect_ros.eval.records import TASKS
+    from physreflect_ros.eval.runner import parse_names
+    from physreflect_ros.graph.readiness import camera_problem
+    from physreflect_ros.sim import camera_bench
+    from physreflect_ros.sim.errors import SimError
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        tasks = parse_names(args.tasks, TASKS, "task")
+        w, h = (int(v) for v in args.size.lower().split("x"))
+        if not (16 <= w <= 1280 and 16 <= h <= 960):
+            raise ValueError
+    except ValueError:
+        print(f"error: --size must be WIDTHxHEIGHT within 16x16 .. 1280x960, got {args.size!r}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.episodes < 1 or args.depth_noise < 0:
+        print("error: --episodes must be >= 1 and --depth-noise >= 0", file=sys.stderr)
+        return 2
+    why = camera_problem(tasks[0], 32)
+    if why:
+        print(f"error: {why}", file=sys.stderr)
+        return 1
+    try:
+        res = camera_bench.run(tasks, args.episodes, args.seed, size=(w, h), depth_noise=args.depth_noise,
+                               shadows=args.shadows, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    except SimError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    res["command"] = "physreflect bench perception " + " ".join(sys.argv[3:]) if len(sys.argv) > 3 else (
+        "physreflect bench perception")
+    print(json.dumps(res, indent=1) if args.json else camera_bench.format_table(res))
+    return 0

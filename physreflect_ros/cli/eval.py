@@ -54,6 +54,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--params", type=Path, action="append", default=[], metavar="FILE",
                    help="ROS 2 parameter file read after params/<node>.yaml, in both modes (repeatable); the "
                         "decision parameters in force are recorded in the results")
+    p.add_argument("--perception", choices=("privileged", "camera"), default="privileged",
+                   help="objects in the state from the simulator's poses (default) or the RGB-D camera and the "
+                        "tags on the objects (camera: every step is rendered, ~50 ms on a CPU)")
     p.add_argument("--max-steps", type=int, default=0, help="step cap per episode (default 0 = the task's own)")
     p.add_argument("--no-expert", dest="expert", action="store_false",
                    help="leave out the scripted expert's row (upper bound)")
@@ -87,6 +90,8 @@ def canonical_argv(args: argparse.Namespace, tasks: tuple[str, ...], variants: t
         argv += ["--episode-timeout", str(args.episode_timeout)]
     if args.ray is not None:
         argv += ["--ray", str(args.ray)]
+    if args.perception != "privileged":
+        argv += ["--perception", args.perception]
     if args.bootstrap != 10_000:
         argv += ["--bootstrap", str(args.bootstrap)]
     if args.bootstrap_seed is not None:
@@ -119,7 +124,8 @@ def run(args: argparse.Namespace) -> int:
                                 models=args.models, disturb=args.disturb, max_steps=args.max_steps,
                                 workers=args.workers, mode=args.mode, expert=args.expert,
                                 episode_timeout_s=args.episode_timeout, domain_id=args.domain_id, argv=argv,
-                                reflector=args.reflector, params_files=tuple(args.params), ray=args.ray)
+                                reflector=args.reflector, params_files=tuple(args.params), ray=args.ray,
+                                perception=args.perception)
     except EvalConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

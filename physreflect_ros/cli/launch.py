@@ -52,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     bag = args.bag or Path("bags") / f"run_{time.strftime('%Y%m%d_%H%M%S')}"
     specs = graph_specs(task=args.task, variant=args.variant, models_dir=args.models, bag_path=bag,
                         disturbances=args.disturb, extra_params_files=args.params, record=not args.no_record,
-                        overrides=policy_overrides(*policy_args(args)), bridge=getattr(args, "bridge", None))
+                        overrides=policy_overrides(*policy_args(args)), bridge=getattr(args, "bridge", None),
+                        perception=getattr(args, "perception", None))
     log_dir = args.log_dir or Path("logs") / time.strftime("%Y%m%d_%H%M%S")
     launcher = Launcher(specs, log_dir=log_dir, domain_id=args.domain_id, on_death=args.on_death,
                         max_restarts=args.max_restarts)

@@ -39,6 +39,9 @@ def add_graph_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy-url", default=None,
                    help="policy server base URL, e.g. http://127.0.0.1:8000 (keep it on loopback; "
                         "SSH-tunnel a GPU host)")
+    p.add_argument("--perception", choices=("privileged", "camera"), default=None,
+                   help="where the objects in the state come from: the simulator's poses (privileged) or the "
+                        "RGB-D camera and the tags on the objects (camera); default: params/perception_state.yaml")
     p.add_argument("--camera-rate", type=float, default=None,
                    help=f"overhead camera rate (Hz) when a server backend needs images (default {CAMERA_RATE_HZ})")
 
@@ -99,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
     log_dir = args.log_dir or bag.with_name(bag.name + ".logs")
     specs = graph_specs(task=args.task, variant=args.variant, models_dir=args.models, bag_path=bag,
                         disturbances=args.disturb, extra_params_files=args.params,
-                        overrides=policy_overrides(*policy_args(args)), bridge=getattr(args, "bridge", None))
+                        overrides=policy_overrides(*policy_args(args)), bridge=getattr(args, "bridge", None),
+                        perception=getattr(args, "perception", None))
     launcher = Launcher(specs, log_dir=log_dir, domain_id=args.domain_id, on_death=args.on_death)
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
     say(f"[run] graph of {len(specs)} nodes, ROS_DOMAIN_ID={launcher.domain_id}, logs in {log_dir}")

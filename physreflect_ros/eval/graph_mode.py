@@ -39,6 +39,7 @@ class LaunchConfig(Protocol):
     domain_id: int | None
     reflector: Path | None
     params_files: tuple[Path, ...]
+    perception: str
 
     def to_dict(self) -> dict[str, Any]: ...
 
@@ -69,7 +70,8 @@ def _run_launch(task: str, variant: str, jobs: list[Job], cfg: LaunchConfig, *,
     learned: dict[str, Any] = {"reflector": "learned", "reflector_path": str(cfg.reflector)} if cfg.reflector else {}
     specs = graph_specs(task=task, variant=variant, models_dir=cfg.models, disturbances=cfg.disturb,
                         record=False, extra_params_files=cfg.params_files,
-                        overrides={n: learned for n in DECISION_NODES} if learned else None)
+                        overrides={n: learned for n in DECISION_NODES} if learned else None,
+                        perception=cfg.perception)
     log_dir = Path(cfg.out) / "graph_logs" / f"{task}_{variant}"
     launcher = Launcher(specs, log_dir=log_dir, domain_id=cfg.domain_id, on_death="stop", echo=log)
     log(f"[eval] graph for {task}/{variant}: {len(specs)} nodes, ROS_DOMAIN_ID={launcher.domain_id}, "

@@ -46,7 +46,8 @@ CONFIG_FILE = "config.json"
 SESSIONS_FILE = "sessions.jsonl"
 MODES = ("in_process", "graph")
 # settings that change what an episode does: a resumed run must match them exactly
-FINGERPRINT_KEYS = ("disturb", "max_steps", "mode", "record_version", "reflector", "execution")
+FINGERPRINT_KEYS = ("disturb", "max_steps", "mode", "record_version", "reflector", "execution", "perception")
+FINGERPRINT_DEFAULTS = {"perception": "privileged"}  # keys added later, as runs before them had them
 Log = Callable[[str], None]
 
 
@@ -99,6 +100,8 @@ class EvalConfig:
     params_files: tuple[Path, ...] = ()
     # in-process: run the episodes as Ray tasks on this cluster ('auto', 'local' or an address); None: workers
     ray: str | None = None
+    # where the objects in the state come from: the simulator's poses or the RGB-D camera (sim.camera)
+    perception: str = "privileged"
 
     def __post_init__(self) -> None:
         from physreflect_ros.core.errors import ConfigError
@@ -131,6 +134,7 @@ class EvalConfig:
             "mode": (self.mode in MODES, f"one of {MODES}"),
             "episode_timeout_s": (self.episode_timeout_s > 0, "> 0"),
             "domain_id": (self.domain_id is None or 0 <= self.domain_id <= 232, "in [0, 232] or None"),
+            "perception": (self.perception in ("privileged", "camera"), "privileged or camera"),
         }
         for name, (ok, want) in checks.items():
             if not ok:
@@ -162,7 +166,7 @@ class EvalConfig:
             "episode_timeout_s": self.episode_timeout_s, "record_version": RECORD_VERSION,
             "reflector": None if self.reflector is None else str(self.reflector),
             "params_files": [str(f) for f in self.params_files], "execution": dict(self.execution),
-            "ray": self.ray,
+            "ray": self.ray, "perception": self.perception,
         }
 
 
@@ -217,7 +221,9 @@ def check_resume(out: Path, fp: Mapping[str, Any]) -> dict[str, Any]:
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         msg = f"{path} is not a config written by `physreflect eval`: {exc}"
         raise ResumeError(msg) from None
-    diffs = [f"{k}: {old.get(k)!r} there, {fp[k]!r} now" for k in FINGERPRINT_KEYS if old.get(k) != fp[k]]
+    def was(k: str) -> Any:  # a key added since that run: its value then was the default
+        return old.get(k, FINGERPRINT_DEFAULTS.get(k))
+    diffs = [f"{k}: {was(k)!r} there, {fp[k]!r} now" for k in FINGERPRINT_KEYS if was(k) != fp[k]]
     old_ck, new_ck = dict(old.get("checkpoints", {})), dict(fp["checkpoints"])
     diffs += [f"checkpoint '{k}' changed (sha256 {old_ck[k][:12]}... there, {new_ck[k][:12]}... now)"
               for k in sorted(set(old_ck) & set(new_ck)) if old_ck[k] != new_ck[k]]
@@ -303,7 +309,7 @@ def run_job(job: Job, cfg_d: Mapping[str, Any]) -> dict[str, Any]:
     col = StepCollector()
     res = run_episode(job.task, job.sim_seed, source=job.source, controller=ctrl, disturbances=cfg_d["disturb"],
                       episode_id=job.episode, max_steps=cfg_d["max_steps"] or None, sink=col,
-                      record_sim_state=False)
+                      record_sim_state=False, perception=cfg_d.get("perception", "privileged"))
     disturbances = [f"{e['kind']}@{e['step']}" for e in res.events if e.get("kind") != "stage"]
     rec = build_record(
         job, cfg_d, success=res.success, failed=res.failed, steps=res.steps, stage_names=res.stage_names,

@@ -92,8 +92,12 @@ def run_episode(
     mjcf_path: str | None = None,
     dart_scale: float = 1.0,
     dagger_beta: float = 0.5,
+    perception: str = "privileged",
 ) -> EpisodeResult:
-    """Run one episode in-process and return its result; each step's Transition goes to `sink`."""
+    """Run one episode in-process and return its result; each step's Transition goes to `sink`.
+
+    perception 'camera': the objects in the state come from the rendered RGB-D camera (sim.camera).
+    """
     from physreflect_ros.sim.env import make_env
 
     if source not in SOURCES:
@@ -103,7 +107,7 @@ def run_episode(
         msg = f"source {source!r} needs a Controller"
         raise ValueError(msg)
     t0 = time.perf_counter()
-    env = make_env(task, seed, disturbances, mjcf_path)
+    env = make_env(task, seed, disturbances, mjcf_path, perception=perception)
     env.reset()
     expert = None
     dart = None

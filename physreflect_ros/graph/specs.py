@@ -28,6 +28,21 @@ def _sampler_variant(files: Sequence[Path], overrides: Mapping[str, Mapping[str,
     return str((overrides or {}).get("policy_sampler", {}).get("variant", found.get("variant", "")))
 
 
+PERCEPTION_SOURCES = ("privileged", "camera")
+CAMERA_RECORD_STRIDE = 10  # 1 frame per second of robot time (0.1 s steps): ~5 MB a frame at 960x720
+CAMERA_PARAMS: dict[str, dict[str, Any]] = {
+    "arm_driver": {"rgbd": True},
+    "perception_state": {"perception": "camera", "camera_qos": "reliable"},
+    "recorder": {"image_stride": CAMERA_RECORD_STRIDE, "extra_topics": [
+        "camera/overhead/color/image_raw=sensor_msgs/msg/Image",
+        "camera/overhead/aligned_depth_to_color/image_raw=sensor_msgs/msg/Image",
+        "camera/overhead/color/camera_info=sensor_msgs/msg/CameraInfo",
+        "camera/overhead/pose=geometry_msgs/msg/PoseStamped@latched",
+        "camera/overhead/tag_map=std_msgs/msg/String@latched",
+    ]},
+}
+
+
 def graph_specs(
     *,
     task: str | None = None,
@@ -40,12 +55,20 @@ def graph_specs(
     params_dir: Path | None = None,
     record: bool = True,
     bridge: str | bool | None = None,
+    perception: str | None = None,
 ) -> list[NodeSpec]:
     """NodeSpecs for every node: params/<node>.yaml, then extra files, then these overrides.
+
+    perception: None = as the params files say; "privileged"; "camera" = arm_driver renders the RGB-D
+    camera with every observation, perception_state estimates the objects from it, and the recorder
+    keeps every CAMERA_RECORD_STRIDE-th frame of it with the tag map and camera pose.
 
     bridge: None/False = arm_driver takes ActionSegments itself; "sim" (or True) = arm_driver with
     interface trajectory behind trajectory_bridge; "robot" = trajectory_bridge instead of arm_driver.
     """
+    if perception is not None and perception not in PERCEPTION_SOURCES:
+        msg = f"perception must be one of {list(PERCEPTION_SOURCES)}, got {perception!r}"
+        raise ValueError(msg)
     mode = "sim" if bridge is True else (bridge or None)
     if mode is not None and mode not in BRIDGE_MODES:
         msg = f"bridge must be one of {list(BRIDGE_MODES)} (or True/None), got {bridge!r}"
@@ -85,6 +108,10 @@ def graph_specs(
                 params["models_dir"] = str(models_dir)
         if name == "recorder" and bag_path:
             params["bag_path"] = str(bag_path)
+        if perception == "camera":
+            params.update(CAMERA_PARAMS.get(name, {}))
+        elif perception == "privileged" and name == "perception_state":
+            params["perception"] = "privileged"
         params.update((overrides or {}).get(name, {}))
         specs.append(NodeSpec(name, f"physreflect_ros.nodes.{name}", files, params))
     return specs

@@ -5,6 +5,10 @@ Publishes (documented rates):
   object_poses (geometry_msgs/PoseArray)  at `sensor_rate_hz` (default 20 Hz) and after every step
   camera/overhead/image_raw (sensor_msgs/Image, rgb8) at `camera_rate_hz` (default 0 = off; rendering
   costs 3-15 ms a frame on the CPU)
+  with `rgbd` on (camera perception), with every observation and stamped like it: the RGB-D camera's
+  camera/overhead/color/image_raw (rgb8), camera/overhead/aligned_depth_to_color/image_raw (32FC1,
+  metres), camera/overhead/color/camera_info; latched per episode camera/overhead/pose (PoseStamped,
+  the optical frame in the base frame) and camera/overhead/tag_map (the tags on this scene's objects)
   physreflect/observation (ArmObservation) after every executed control step and after a reset
   physreflect/step_report (StepReport) after every executed ActionSegment
   physreflect/episode_status (EpisodeStatus, latched) at start, stage changes, holds and the end
@@ -31,14 +35,15 @@ says so in EpisodeStatus.driver_state.
 
 from __future__ import annotations
 
+import json
 import time
 from typing import Any
 
 import numpy as np
-from geometry_msgs.msg import Pose, PoseArray, WrenchStamped
+from geometry_msgs.msg import Pose, PoseArray, PoseStamped, WrenchStamped
 from physreflect_msgs.msg import ActionSegment, ArmObservation, EpisodeCommand, EpisodeStatus, StepReport
-from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Float64MultiArray
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Float64MultiArray, String
 from trajectory_msgs.msg import JointTrajectory
 
 from physreflect_ros.graph.records import diagnostics_arrays
@@ -48,6 +53,7 @@ from physreflect_ros.nodes.common import (
     COMMAND_QOS,
     LATCHED_QOS,
     RELIABLE_QOS,
+    RGBD_QOS,
     SENSOR_QOS,
     STEP_DATA_QOS,
     Param,
@@ -89,6 +95,9 @@ PARAMS = (
     Param("sensor_rate_hz", 20.0, "rate of joint_states, wrist_wrench, object_poses (Hz)", low=0.0, high=500.0),
     Param("camera_rate_hz", 0.0, "rate of the overhead camera image (Hz, 0 = off)", low=0.0, high=30.0),
     Param("camera_size", 128, "camera image width and height (px)", low=16, high=1024),
+    Param("rgbd", False, "render the RGB-D camera with every observation (for perception: camera)"),
+    Param("rgbd_width", 960, "RGB-D image width (px)", low=16, high=1280),
+    Param("rgbd_height", 720, "RGB-D image height (px)", low=16, high=960),
     Param("record_sim_state", True, "put the simulator state before each step into StepReport (replay)"),
     Param("interface", "native", "command interface: native (ActionSegment to the simulator's controller) or "
           "trajectory (JointTrajectory in, joint_states + wrench out, as a real robot behind trajectory_bridge)",
@@ -125,8 +134,8 @@ class ArmDriver(ArmEpisodeNode):
         """Create publishers, subscriptions and timers (the MuJoCo model is built per episode)."""
         from physreflect_ros.graph.readiness import camera_problem
 
-        if self.params["camera_rate_hz"] > 0:
-            # a policy server needs the frames: refuse now, by name, rather than hold every episode
+        if self.params["camera_rate_hz"] > 0 or self.params["rgbd"]:
+            # a policy server or camera perception needs the frames: refuse now, by name, rather than hold every episode
             why = camera_problem(self.task, int(self.params["camera_size"]), self.params["mjcf_path"] or None)
             if why:
                 raise RuntimeError(why)
@@ -139,6 +148,15 @@ class ArmDriver(ArmEpisodeNode):
         self.pub_wrench = advertise(self, WrenchStamped, Topics.WRENCH, SENSOR_QOS)
         self.pub_poses = advertise(self, PoseArray, Topics.OBJECT_POSES, SENSOR_QOS)
         self.pub_image = advertise(self, Image, Topics.IMAGE_OVERHEAD, SENSOR_QOS)
+        self._rgbd: Any = None
+        if self.params["rgbd"]:
+            # reliable: in simulation every observation's frame must arrive, or the state would differ
+            # from the in-process runner's; perception_state's camera_qos 'sensor' still matches
+            self.pub_rgb = advertise(self, Image, Topics.CAMERA_COLOR, RGBD_QOS)
+            self.pub_depth = advertise(self, Image, Topics.CAMERA_DEPTH, RGBD_QOS)
+            self.pub_info = advertise(self, CameraInfo, Topics.CAMERA_INFO, RGBD_QOS)
+            self.pub_cam_pose = advertise(self, PoseStamped, Topics.CAMERA_POSE, LATCHED_QOS)
+            self.pub_tag_map = advertise(self, String, Topics.TAG_MAP, LATCHED_QOS)
         subscribe(self, ActionSegment, Topics.ACTION, self._on_action, COMMAND_QOS)
         subscribe(self, EpisodeCommand, Topics.EPISODE_COMMAND, self._on_command, COMMAND_QOS)
         if self.trajectory_mode:
@@ -209,6 +227,8 @@ class ArmDriver(ArmEpisodeNode):
         self.last_command = time.monotonic()
         if self.trajectory_mode:
             self._publish_sensors()  # first, so the bridge plans step 0 from this episode's posture
+        if self.params["rgbd"]:
+            self._start_rgbd()
         self._publish_status(EpisodeStatus.EVENT_START)
         self._publish_observation(0)
 
@@ -402,11 +422,59 @@ class ArmDriver(ArmEpisodeNode):
         self._execute(msg, acts, n, step)
 
     # publishing -----------------------------------------------------------------------------------
+    def _start_rgbd(self) -> None:
+        """This episode's renderer, and the latched camera pose and tag map (the scene is new)."""
+        from physreflect_ros.perception.camera import mat_to_quat
+        from physreflect_ros.sim.camera import RgbdRenderer, camera_model, tag_map
+
+        if self._rgbd is not None:
+            self._rgbd.close()
+        w, h = int(self.params["rgbd_width"]), int(self.params["rgbd_height"])
+        self._rgbd = RgbdRenderer(self.env.physics, w, h)
+        self._cam = camera_model(self.env.physics, "overhead", w, h)
+        pose = PoseStamped()
+        pose.header.stamp, pose.header.frame_id = stamp_now(self), "base"
+        pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = (float(v) for v in self._cam.pos_base_cam)
+        q = mat_to_quat(self._cam.rot_base_cam)
+        pose.pose.orientation.w, pose.pose.orientation.x, pose.pose.orientation.y, pose.pose.orientation.z = (
+            float(v) for v in q)
+        self.pub_cam_pose.publish(pose)
+        self.pub_tag_map.publish(String(data=json.dumps({"episode_id": self.episode_id,
+                                                         **tag_map(self.env.task).to_dict()})))
+
+    def _publish_rgbd(self, stamp: Any) -> None:
+        """The RGB-D frame of the current state, stamped like the observation it belongs to."""
+        rgb, depth = self._rgbd.render("overhead")
+        cam = self._cam
+        frame_id = cam.frame_id
+        img = Image()
+        img.header.stamp, img.header.frame_id = stamp, frame_id
+        img.height, img.width, img.encoding, img.step = rgb.shape[0], rgb.shape[1], "rgb8", rgb.shape[1] * 3
+        img.data = rgb.tobytes()
+        dep = Image()
+        dep.header.stamp, dep.header.frame_id = stamp, frame_id
+        dep.height, dep.width, dep.encoding, dep.step = depth.shape[0], depth.shape[1], "32FC1", depth.shape[1] * 4
+        dep.data = depth.astype("<f4").tobytes()
+        info = CameraInfo()
+        info.header.stamp, info.header.frame_id = stamp, frame_id
+        info.width, info.height = cam.width, cam.height
+        info.distortion_model = "plumb_bob"
+        info.d = [0.0] * 5
+        info.k = [float(v) for v in cam.k.ravel()]
+        info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        info.p = [float(cam.k[0, 0]), 0.0, float(cam.k[0, 2]), 0.0, 0.0, float(cam.k[1, 1]), float(cam.k[1, 2]), 0.0,
+                  0.0, 0.0, 1.0, 0.0]
+        self.pub_rgb.publish(img)
+        self.pub_depth.publish(dep)
+        self.pub_info.publish(info)
+
     def _publish_observation(self, decision_step: int, done: bool = False) -> None:
         env = self.env
         o = env.history[-1]
         m = ArmObservation()
         m.header.stamp = stamp_now(self)
+        if self._rgbd is not None:
+            self._publish_rgbd(m.header.stamp)
         m.header.frame_id = "base"
         m.episode_id, m.step_id, m.decision_step = self.episode_id or 0, int(o.step), int(decision_step)
         m.episode_done = done

@@ -41,6 +41,9 @@ STEP_DATA_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
 )
 STEP_DATA_SUB_QOS = (STEP_DATA_QOS, RELIABLE_QOS)
+# camera perception's RGB-D frames (MBs each): reliable so every observation's frame arrives in
+# simulation, shallow so a slow reader costs a few frames of memory, not a queue of them
+RGBD_QOS = QoSProfile(depth=8, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
 class Topics:
@@ -51,6 +54,12 @@ class Topics:
     OBJECT_POSES = "object_poses"
     IMAGE_OVERHEAD = "camera/overhead/image_raw"
     IMAGE_WRIST = "camera/wrist/image_raw"
+    # the RGB-D camera of camera perception, named as realsense2_camera names its streams
+    CAMERA_COLOR = "camera/overhead/color/image_raw"
+    CAMERA_DEPTH = "camera/overhead/aligned_depth_to_color/image_raw"
+    CAMERA_INFO = "camera/overhead/color/camera_info"
+    CAMERA_POSE = "camera/overhead/pose"  # PoseStamped, latched: the optical frame in the base frame
+    TAG_MAP = "camera/overhead/tag_map"  # std_msgs/String JSON, latched: which tag is where, per episode
     OBSERVATION = "physreflect/observation"
     STATE = "physreflect/state"
     CANDIDATES = "physreflect/candidates"

@@ -54,11 +54,16 @@ GRAPH_TOPICS: dict[str, tuple[str, str]] = {
     GRIPPER_TOPIC: ("std_msgs/msg/Float64MultiArray", "command"),
 }
 
+STRIDED_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo")
+
 PARAMS = (
     Param("bag_path", "", "folder of the bag to create (must not exist); '' = bags/run_<time>"),
     Param("topics", [""], "topics to record; [''] = every topic of the graph"),
     Param("extra_topics", [""], "more topics to record, each 'name=pkg/msg/Type' or 'name=pkg/msg/Type@qos' "
           "(qos: sensor, reliable (the default), latched or command), e.g. a remapped bridge command topic"),
+    Param("image_stride", 1, "of every Image and CameraInfo topic keep the messages whose publication sequence "
+          "number is 1, 1 + N, 1 + 2N, ... (1 = all); losses are counted against what the stride keeps",
+          low=1, high=10000),
     Param("flush_interval_s", 0.5, "close and flush the open chunk at least this often (s): bounds a kill's loss",
           low=0.05, high=10.0),
     Param("compression", "zstd", "chunk compression", choices=("zstd", "lz4", "none")),
@@ -100,6 +105,7 @@ class Recorder(ManagedNode):
         self._subs: list[Any] = []
         self._max_seq: dict[str, int] = {}
         self.errors = 0
+        self._stride: dict[str, int] = {}
         super().__init__(node_name, PARAMS)
 
     def recorded_topics(self) -> dict[str, tuple[str, str, str]]:
@@ -130,6 +136,9 @@ class Recorder(ManagedNode):
         self.writer = BagWriter(
             Path(path), flush_interval_s=self.params["flush_interval_s"], compression=self.params["compression"],
         )
+        stride = int(self.params["image_stride"])
+        self._stride = {full: stride for full, (_t, typename, _q) in topics.items()
+                        if stride > 1 and typename in STRIDED_TYPES}
         for full, (topic, typename, qos_kind) in topics.items():
             self.writer.add_topic(full, typename, qos=qos_profile(
                 reliable=qos_kind != "sensor", transient_local=qos_kind == "latched"))
@@ -144,6 +153,9 @@ class Recorder(ManagedNode):
         if writer is None:
             return
         seq = info.get("publication_sequence_number")
+        stride = self._stride.get(topic, 1)
+        if stride > 1 and isinstance(seq, int) and (seq - 1) % stride:
+            return  # the documented subsample of a camera stream (image_stride)
         if isinstance(seq, int) and seq > self._max_seq.get(topic, 0):
             self._max_seq[topic] = seq
         stamp = info.get("received_timestamp") or time.time_ns()
@@ -160,7 +172,8 @@ class Recorder(ManagedNode):
         if writer is None:
             return
         for topic, seq in self._max_seq.items():
-            writer.set_published(topic, seq)
+            stride = self._stride.get(topic, 1)
+            writer.set_published(topic, (seq - 1) // stride + 1 if stride > 1 else seq)
         writer.set_custom("physreflect.recorder_errors", str(self.errors))
         writer.close()
         lost = {t: c["lost"] for t, c in writer.counts().items() if c["lost"]}

@@ -9,6 +9,7 @@ get_sim_state/set_sim_state replay any recorded step bit for bit.
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -16,7 +17,15 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from physreflect_ros.perception.estimator import (
+    CameraPerception,
+    EntityEstimate,
+    Frame,
+    apply_estimates,
+    gripper_holds,
+)
 from physreflect_ros.sim import disturbances as dist
+from physreflect_ros.sim.camera import RgbdRenderer, camera_model, tag_map, texture_assets
 from physreflect_ros.sim.errors import ActionError, ConfigError, StateError
 from physreflect_ros.sim.perception import HISTORY_LEN, STATE_SPEC, Obs, perceive
 from physreflect_ros.sim.physics import (
@@ -33,6 +42,8 @@ from physreflect_ros.sim.tasks.base import ExpertNoise, Task
 from physreflect_ros.state_spec import StateSpec
 
 STATE_VERSION = 1.0
+PERCEPTION_SOURCES = ("privileged", "camera")
+CAMERA_SIZE = (960, 720)  # width, height of the perception camera (px): a 3 cm face is ~40 px wide
 _HEADER = 5  # version, episode seed, step, completed stages, gripper command
 
 
@@ -59,8 +70,29 @@ class Env:
         seed: int,
         disturbances: dist.DisturbanceConfig | str | None = None,
         mjcf_path: str | os.PathLike[str] | None = None,
+        *,
+        perception: str = "privileged",
+        camera: str = "overhead",
+        camera_size: tuple[int, int] = CAMERA_SIZE,
+        depth_noise: float = 0.0,
+        shadows: bool = False,
     ) -> None:
         _check_task(task)
+        if perception not in PERCEPTION_SOURCES:
+            msg = f"perception must be one of {PERCEPTION_SOURCES}, got {perception!r}"
+            raise ConfigError(msg)
+        # perception 'camera': the free objects' positions come from the rendered RGB-D camera
+        # (perception/estimator.py) instead of the simulator's poses; everything else is unchanged
+        self.perception = perception
+        self.camera = camera
+        self.camera_size = (int(camera_size[0]), int(camera_size[1]))
+        self.depth_noise = float(depth_noise)  # depth std (m) at 1 m, growing with z^2 as a stereo camera's
+        self.shadows = bool(shadows)
+        self.camera_perception: CameraPerception | None = None
+        self._rgbd: RgbdRenderer | None = None
+        self.last_frame: Frame | None = None
+        self.last_estimates: dict[str, EntityEstimate] = {}
+        self.render_s = 0.0
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
             msg = f"seed must be an int, got {type(seed).__name__}"
             raise ConfigError(msg)
@@ -103,9 +135,15 @@ class Env:
         """(Re)build the randomized scene of an episode seed; deterministic in the seed."""
         rng = np.random.default_rng([episode_seed, 1])
         self.task = TASKS[self.task_name](rng)
-        xml = build_scene_xml(self.task_name, self.task.bodies_xml(), self.task.extras_xml(), self.mjcf_path)
-        self.physics = Physics(xml)
+        bodies = self.task.bodies_xml()
+        tex_xml, tex_files = texture_assets(self.task)  # the tags the camera sees (visual only)
+        xml = build_scene_xml(self.task_name, bodies, self.task.extras_xml(), self.mjcf_path, tex_xml)
+        self.physics = Physics(xml, tex_files)
         self.task.bind(self.physics)
+        if self.perception == "camera":
+            if self._rgbd is not None:
+                self._rgbd.close()
+            self._rgbd = RgbdRenderer(self.physics, *self.camera_size, shadows=self.shadows)
         self._apply_model_disturbances(np.random.default_rng([episode_seed, 2]))
         self._built_seed = episode_seed
 
@@ -151,6 +189,8 @@ class Env:
         self.gripper_cmd = 0.0
         self.events = list(self._model_events)
         self.task.bind(p)
+        if self.perception == "camera":  # after the settle: the clutter's anchors are its resting poses
+            self.camera_perception = CameraPerception(tag_map(self.task))
         obs = self._observe()
         self._history = [obs]
         return obs
@@ -280,6 +320,8 @@ class Env:
         if noise > 0:
             objs = objs + rng.normal(0.0, noise, objs.shape) * present[:, None]
             wrench = wrench + rng.normal(0.0, 100.0 * noise, 6)
+        if self.camera_perception is not None:
+            objs, present, goals = self._camera_objects(objs, present, goals)
         art = self.task.articulation()
         return Obs(
             step=self.step_count,
@@ -300,6 +342,23 @@ class Env:
             stage=self.completed,
             n_stages=len(self.stages),
         )
+
+    def _camera_objects(self, objs: np.ndarray, present: np.ndarray,
+                        goals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The object slots as the camera sees them now (render, detect, track)."""
+        assert self._rgbd is not None and self.camera_perception is not None
+        p = self.physics
+        t0 = time.perf_counter()
+        rgb, depth = self._rgbd.render(self.camera)
+        self.render_s = time.perf_counter() - t0
+        if self.depth_noise > 0:
+            rng = dist.step_rng(self.episode_seed, self.step_count + 2_000_000)
+            depth = (depth + rng.normal(0.0, self.depth_noise, depth.shape) * depth**2).astype(np.float32)
+        frame = Frame(rgb, depth, camera_model(p, self.camera, *self.camera_size))
+        est = self.camera_perception.update(frame, float(p.data.time), p.tcp_pos(), p.tcp_mat(),
+                                            gripper_holds(self.gripper_cmd, p.gripper_opening()))
+        self.last_frame, self.last_estimates = frame, est
+        return apply_estimates(objs, present, goals, est, self.camera_perception.tag_map)
 
     @property
     def history(self) -> list[Obs]:
@@ -370,6 +429,8 @@ class Env:
         self.completed = int(s[3])
         self.gripper_cmd = float(s[4])
         self.task.bind(self.physics)
+        if self.perception == "camera":  # a restored state starts a fresh track: the old one saw another past
+            self.camera_perception = CameraPerception(tag_map(self.task))
         obs = self._observe()
         self._history = [obs]
 
@@ -405,10 +466,13 @@ class Env:
         return r.render().copy()
 
     def close(self) -> None:
-        """Free the cached renderer (GL context), if any."""
+        """Free the cached renderers (GL contexts), if any."""
         cached = self.__dict__.pop("_renderer", None)
         if cached is not None:
             cached[1].close()
+        if self._rgbd is not None:
+            self._rgbd.close()
+            self._rgbd = None
 
 
 class Expert:
@@ -477,10 +541,11 @@ def _replanning(env: Env, noise: ExpertNoise) -> Iterator[np.ndarray]:
 
 
 def make_env(
-    task: str, seed: int, disturbances: dist.DisturbanceConfig | str | None = None, mjcf_path: str | None = None
+    task: str, seed: int, disturbances: dist.DisturbanceConfig | str | None = None, mjcf_path: str | None = None,
+    *, perception: str = "privileged",
 ) -> Env:
-    """Build an environment for one of the five tasks (see TASKS)."""
-    return Env(task, seed, disturbances, mjcf_path)
+    """Build an environment for one of the five tasks (see TASKS); perception 'camera' estimates the objects."""
+    return Env(task, seed, disturbances, mjcf_path, perception=perception)
 
 
 def make_expert(task: str, noisy: bool = False, rng: np.random.Generator | None = None) -> Expert:

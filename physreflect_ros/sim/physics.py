@@ -58,7 +58,7 @@ SCENE_TEMPLATE = """
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{dt}" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <visual>
-    <global offwidth="640" offheight="480" azimuth="180" elevation="-35"/>
+    <global offwidth="1280" offheight="960" azimuth="180" elevation="-35"/>
     <quality shadowsize="1024"/>
     <headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35"/>
   </visual>
@@ -79,6 +79,7 @@ SCENE_TEMPLATE = """
     <texture name="grid" type="2d" builtin="checker" rgb1="0.82 0.80 0.76" rgb2="0.76 0.74 0.70"
              width="256" height="256"/>
     <material name="tabletop" texture="grid" texrepeat="6 6"/>
+{assets}
   </asset>
   <worldbody>
     <light pos="0.6 0.3 1.6" dir="-0.1 -0.2 -1" diffuse="0.45 0.45 0.45" castshadow="true"/>
@@ -139,13 +140,15 @@ def yaw_of(rot: np.ndarray) -> float:
     return float(np.arctan2(rot[1, 0], rot[0, 0]))
 
 
-def build_scene_xml(task: str, bodies: str, extras: str = "", arm_path: str | os.PathLike[str] | None = None) -> str:
-    """Scene MJCF text: the arm MJCF included, table, cameras and the task's bodies and extras."""
+def build_scene_xml(task: str, bodies: str, extras: str = "", arm_path: str | os.PathLike[str] | None = None,
+                    assets: str = "") -> str:
+    """Scene MJCF text: the arm MJCF included, table, cameras, the task's bodies, extras and assets."""
     arm = Path(arm_path) if arm_path is not None else DEFAULT_ARM
     if not arm.is_file():
         msg = f"arm MJCF {str(arm)!r} does not exist"
         raise ConfigError(msg)
-    return SCENE_TEMPLATE.format(task=task, dt=PHYSICS_DT, arm=arm.resolve(), bodies=bodies, extras=extras)
+    return SCENE_TEMPLATE.format(task=task, dt=PHYSICS_DT, arm=arm.resolve(), bodies=bodies, extras=extras,
+                                 assets=assets)
 
 
 @dataclass
@@ -160,9 +163,9 @@ class ControlReport:
 class Physics:
     """MuJoCo model + data with named handles for the arm, its controller and state save/restore."""
 
-    def __init__(self, xml: str) -> None:
+    def __init__(self, xml: str, assets: dict[str, bytes] | None = None) -> None:
         try:
-            self.model = mujoco.MjModel.from_xml_string(xml)
+            self.model = mujoco.MjModel.from_xml_string(xml, assets or {})
         except ValueError as exc:
             msg = f"scene MJCF does not compile: {exc}"
             raise ConfigError(msg) from exc

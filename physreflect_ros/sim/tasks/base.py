@@ -75,12 +75,14 @@ def open_box(
     return "\n".join(parts)
 
 
-def free_box(name: str, pos: Vec, half: Vec, color: str, yaw: float = 0.0) -> str:
-    """A free-floating box object body (graspable)."""
+def free_box(name: str, pos: Vec, half: Vec, color: str, yaw: float = 0.0, *, tagged: bool = False) -> str:
+    """A free-floating box object body (graspable); `tagged`: its faces carry the tags of sim/camera.py."""
     q = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+    # a tagged box's colour is in its texture (the tags' quiet zones must stay white); visual only
+    look = f'material="{name}_tags" rgba="1 1 1 1"' if tagged else f'rgba="{rgba(color)}"'
     return (
         f'<body name="{name}" pos="{fmt(pos)}" quat="{fmt(q)}"><freejoint name="{name}_joint"/>'
-        f'<geom name="{name}_geom" class="object" size="{fmt(half)}" rgba="{rgba(color)}"/></body>'
+        f'<geom name="{name}_geom" class="object" size="{fmt(half)}" {look}/></body>'
     )
 
 
@@ -119,6 +121,21 @@ class Task:
     def template_fields(self) -> dict[str, str]:
         """Words the instruction templates fill in."""
         return {}
+
+    def free_box(self, name: str, pos: Vec, half: Vec, color: str, yaw: float = 0.0) -> str:
+        """A free box body whose faces carry tags for the camera (sim/camera.py); kept in `tagged_boxes`."""
+        boxes: dict[str, tuple[Vec, tuple[float, float, float]]] = self.__dict__.setdefault("tagged_boxes", {})
+        boxes[name] = (np.asarray(half, dtype=np.float64).copy(), COLORS[color])
+        return free_box(name, pos, half, color, yaw, tagged=True)
+
+    def slot_entities(self) -> list[str | None]:
+        """The tagged body that fills each object slot now (None: the slot is a fixture point, not a free body)."""
+        boxes = self.__dict__.get("tagged_boxes", {})
+        return [next(iter(boxes), None), None]
+
+    def entity_anchor(self, name: str) -> Vec | None:
+        """A tagged body's reference position when several compete for slot 1 (its goal there), else None."""
+        return None
 
     def bind(self, physics: Physics) -> None:
         """Cache named handles and initial poses after compilation/reset."""

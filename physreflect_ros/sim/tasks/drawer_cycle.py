@@ -15,7 +15,6 @@ from physreflect_ros.sim.tasks.base import (
     TaskEnv,
     box,
     fmt,
-    free_box,
     goto,
     guarded,
     hold,
@@ -88,7 +87,7 @@ class DrawerCycle(Task):
             f'frictionloss="{self.friction:.3f}" armature="0.2"/>'
             + "\n".join(drawer)
             + "</body>\n"
-            + free_box("object", self.obj0, self.obj_half, self.color)
+            + self.free_box("object", self.obj0, self.obj_half, self.color)
         )
 
     def extras_xml(self) -> str:

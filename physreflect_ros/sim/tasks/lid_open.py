@@ -15,7 +15,6 @@ from physreflect_ros.sim.tasks.base import (
     TaskEnv,
     box,
     fmt,
-    free_box,
     goto,
     guarded,
     hold,
@@ -80,7 +79,7 @@ class LidOpen(Task):
             + "</body>\n"
             + lid
             + "\n"
-            + free_box("object", obj, self.obj_half, self.color)
+            + self.free_box("object", obj, self.obj_half, self.color)
             + "\n"
             f'<body name="goal_mark" pos="{fmt(self.goal + np.array([0, 0, 0.001]))}">'
             '<geom class="marker" size="0.035 0.001"/></body>'

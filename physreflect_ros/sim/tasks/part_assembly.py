@@ -15,7 +15,6 @@ from physreflect_ros.sim.tasks.base import (
     TaskEnv,
     box,
     fmt,
-    free_box,
     goto,
     hold,
     move_action,
@@ -81,7 +80,7 @@ class PartAssembly(Task):
             + "\n".join(walls)
             + seat
             + "</body>\n"
-            + free_box("peg", self.peg0, self.peg_half, self.color)
+            + self.free_box("peg", self.peg0, self.peg_half, self.color)
         )
 
     def extras_xml(self) -> str:

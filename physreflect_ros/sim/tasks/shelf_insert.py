@@ -14,7 +14,6 @@ from physreflect_ros.sim.tasks.base import (
     TaskEnv,
     box,
     fmt,
-    free_box,
     goto,
     hold,
     move_action,
@@ -80,7 +79,7 @@ class ShelfInsert(Task):
             f'<body name="shelf" pos="{fmt(self.shelf)}">'
             + "\n".join(parts)
             + "</body>\n"
-            + free_box("block", self.obj0, self.obj_half, self.color)
+            + self.free_box("block", self.obj0, self.obj_half, self.color)
         )
 
     def movable_bodies(self) -> tuple[str, ...]:

@@ -14,7 +14,6 @@ from physreflect_ros.sim.tasks.base import (
     Task,
     TaskEnv,
     fmt,
-    free_box,
     goto,
     hold,
     open_box,
@@ -81,9 +80,9 @@ class TableBusy(Task):
             )
             + "</body>"
         ]
-        parts.append(free_box("target", self.target, self.target_half, self.color))
+        parts.append(self.free_box("target", self.target, self.target_half, self.color))
         for i, (p, h, c) in enumerate(self.clutter):
-            parts.append(free_box(f"clutter{i}", p, h, c))
+            parts.append(self.free_box(f"clutter{i}", p, h, c))
         return "\n".join(parts)
 
     def bind(self, physics: Physics) -> None:
@@ -145,6 +144,19 @@ class TableBusy(Task):
         else:
             slots.append(None)
         return slots
+
+    def slot_entities(self) -> list[str | None]:
+        """The target, and the clutter block object_slots puts in slot 1 (nearest start pose to the target)."""
+        if not self.clutter0:
+            return ["target", None]
+        tgt = self.body_pos("target")
+        return ["target", f"clutter{int(np.argmin([np.linalg.norm(p0 - tgt) for p0 in self.clutter0]))}"]
+
+    def entity_anchor(self, name: str) -> np.ndarray | None:
+        """A clutter block's start pose: object_slots' choice of slot 1 and that slot's goal."""
+        if name.startswith("clutter"):
+            return self.clutter0[int(name[len("clutter"):])].copy()
+        return None
 
     def diagnostics(self) -> dict[str, float]:
         """Clutter displacement and target-container misalignment."""
