@@ -29,6 +29,7 @@ typecheck: setup
 # standard library only: needs no setup
 readme:
 	@python3 scripts/readme_tables.py
+	@python3 scripts/readme_tables.py --readme docs/camera.md
 
 clean:
 	rm -rf build .pytest_cache .mypy_cache .ruff_cache

@@ -18,8 +18,10 @@ and this script rewrites what is between the markers from the committed files NA
   bench           the graph's reliability and scale-out figures: bench/soak.json (`physreflect
                   bench soak --json`) and bench/parallel_main.json (`physreflect bench parallel
                   --json` on the main table); measurements of the software, so not pipeline stages
+  perception      docs/camera.md's table of the camera estimate's pose errors: bench/perception.json
+                  and bench/perception_depth_noise.json (`physreflect bench perception --json`)
 
-    python scripts/readme_tables.py           rewrite the blocks of README.md
+    python scripts/readme_tables.py           rewrite the blocks of README.md (and --readme docs/camera.md)
     python scripts/readme_tables.py --check   exit 1, with a diff, when a block differs from the reports
 
 Standard library only (no torch, no rclpy), so it runs before `make setup` and in any test.
@@ -225,14 +227,51 @@ def render_bench(root: Path) -> str:
     return "\n".join(wrap(line, "  ") for line in lines) + "\n"
 
 
+def _f(v: float | None, nd: int = 1) -> str:
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def render_perception(root: Path) -> str:
+    """docs/camera.md's table: bench/perception.json, per task, and the depth-noise run's range (links from docs/)."""
+    rel, noisy_rel = "bench/perception.json", "bench/perception_depth_noise.json"
+    res, noisy = load_json(root, rel), load_json(root, noisy_rel)
+    st = _field(res, rel, "settings")
+    lines = [
+        wrap(f"[{rel}](../{rel}), `{res['command']}` ({st['width']}x{st['height']}, noisy-expert episodes, seed "
+             f"{st['seed']}):"),
+        "",
+        "| task | in view: position mm, median / p95 | orientation deg, median / p95 | held: position mm, median / "
+        "p95 | slot object lost, % of steps | detection + track ms, median / p95 | rendering ms |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in _field(res, rel, "tasks"):
+        fr, he = r["fresh"], r["held"]
+        lines.append(
+            f"| {r['task']} | {_f(fr['pos_mm_median'])} / {_f(fr['pos_mm_p95'])} | {_f(fr['rot_deg_median'])} / "
+            f"{_f(fr['rot_deg_p95'])} | {_f(he['pos_mm_median'])} / {_f(he['pos_mm_p95'])} (n {he['n']}) | "
+            f"{100 * r['lost_slot_share']:.1f} | {_f(r['perception_ms_median'])} / {_f(r['perception_ms_p95'])} | "
+            f"{_f(r['render_ms_median'], 0)} |"
+        )
+    nt = _field(noisy, noisy_rel, "tasks")
+    med = [r["fresh"]["pos_mm_median"] for r in nt]
+    p95 = [r["fresh"]["pos_mm_p95"] for r in nt]
+    lines += ["", wrap(
+        f"With depth noise of {noisy['settings']['depth_noise'] * 1000:.0f} mm at 1 m ([{noisy_rel}](../{noisy_rel}), "
+        f"`{noisy['command']}`), the in-view position error per task is a median of {min(med):.1f}-{max(med):.1f} mm "
+        f"and a p95 of {min(p95):.1f}-{max(p95):.1f} mm.", "")]
+    return "\n".join(lines) + "\n"
+
+
 def renderer(name: str) -> Callable[[Path], str]:
     if name == "status":
         return render_status
     if name == "bench":
         return render_bench
+    if name == "perception":
+        return render_perception
     if re.fullmatch(r"results/[A-Za-z0-9_.-]+", name):
         return lambda root: render_results(root, name)
-    msg = f"unknown generated block {name!r} (known: 'results/<dir>', 'status', 'bench')"
+    msg = f"unknown generated block {name!r} (known: 'results/<dir>', 'status', 'bench', 'perception')"
     raise ReadmeError(msg)
 
 

@@ -32,3 +32,43 @@ def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from tiny_models import build_tiny_models
 
     return build_tiny_models(tmp_path_factory.mktemp("models"))
+
+
+# A multi-process test that never ends must not hold CI until its 90-minute limit with nothing said.
+# pytest.ini's faulthandler_timeout (600 s) prints every thread's stack past that bound; a graph
+# test then ends the run here, with exit code 1, so `make test` fails with the stacks in its log.
+# The longest graph test takes about 2 minutes on 2 loaded cores.
+GRAPH_TEST_EXIT_S = 630
+
+
+def _terminal_fd(config: pytest.Config) -> int:
+    """The file descriptor pytest's faulthandler writes to (the terminal's stderr, not the capture)."""
+    try:
+        from _pytest.faulthandler import fault_handler_stderr_fd_key
+
+        return int(config.stash[fault_handler_stderr_fd_key])
+    except (ImportError, KeyError):
+        return 2
+
+
+@pytest.fixture(autouse=True)
+def _graph_test_bound(request: pytest.FixtureRequest) -> object:
+    """Past GRAPH_TEST_EXIT_S, a graph test ends the whole run (exit 1) after its stacks were printed."""
+    if request.node.get_closest_marker("graph") is None:
+        yield
+        return
+    import threading
+
+    fd = _terminal_fd(request.config)
+
+    def _exit() -> None:
+        os.write(fd, f"\n{request.node.nodeid} ran past {GRAPH_TEST_EXIT_S} s: ending the test run (exit 1)\n".encode())
+        os._exit(1)
+
+    timer = threading.Timer(GRAPH_TEST_EXIT_S, _exit)
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()

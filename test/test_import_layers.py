@@ -20,6 +20,7 @@ import only folders on lower floors, never one on its own floor or above.
     floor 0  physreflect_ros (__init__), state_spec, mlp, levels,      -- import nothing of the package
              rosenv, msgconv, parallel
     floor 1  policies    the proposal policies Phi_phi (built-in, remote VLA servers)
+             perception  the camera side of P: camera model, tags, RGB-D object poses and their track
     floor 2  core        the method: E_feas, selection, reflection, Phase I/II training
     floor 3  sim         the MuJoCo arm and five tasks; implements core's CorrectionSim
     floor 4  robot       the real-arm contract, IK, segment planning (reads sim.physics constants)

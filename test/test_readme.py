@@ -25,6 +25,8 @@ SOURCES = (
     "models/reflector/metrics.json",
     "bench/soak.json",
     "bench/parallel_main.json",
+    "bench/perception.json",
+    "bench/perception_depth_noise.json",
 )
 
 
@@ -186,3 +188,11 @@ def test_the_link_check_sees_broken_links(tmp_path: Path) -> None:
     assert _slug("Under pushes ([results/disturb_push](../results/disturb_push/report.md))") == (
         "under-pushes-resultsdisturb_push"
     )
+
+
+def test_camera_doc_figures_match_the_committed_benchmarks() -> None:
+    out = _check(ROOT / "docs" / "camera.md", ROOT, "--check")
+    assert out.returncode == 0, f"docs/camera.md's table differs from bench/perception*.json:\n{out.stderr}"
+    table = _block((ROOT / "docs" / "camera.md").read_text(), "perception")
+    rows = [ln for ln in table.splitlines() if ln.startswith("| ")]
+    assert len(rows) == 1 + 5, f"expected a header and five task rows: {rows}"

@@ -25,6 +25,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "run",
     "replay",
     "eval",
+    "compare",
     "monitor",
     "bag",
     "bench",

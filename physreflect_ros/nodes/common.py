@@ -60,6 +60,7 @@ class Topics:
     CAMERA_INFO = "camera/overhead/color/camera_info"
     CAMERA_POSE = "camera/overhead/pose"  # PoseStamped, latched: the optical frame in the base frame
     TAG_MAP = "camera/overhead/tag_map"  # std_msgs/String JSON, latched: which tag is where, per episode
+    ESTIMATED_POSES = "perception/object_poses"  # PoseArray: the camera's estimate of every tagged object
     OBSERVATION = "physreflect/observation"
     STATE = "physreflect/state"
     CANDIDATES = "physreflect/candidates"

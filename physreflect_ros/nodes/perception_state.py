@@ -15,6 +15,9 @@ No torch import.
               camera/overhead/tag_map, the camera's pose from `camera_pose` or its latched pose topic.
               An observation whose frame never comes, or a malformed frame, gives no state: the
               sampler then sends nothing and the driver holds, and the reason is logged and counted.
+              With each frame it publishes perception/object_poses (geometry_msgs/PoseArray, base
+              frame): one pose per entity of the tag map, in its order, orientation included; an
+              entity without a pose (lost) has all zeros, quaternion included (w = 0).
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 from physreflect_msgs.msg import AbstractState, ArmObservation
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
@@ -131,6 +134,7 @@ class PerceptionState(Node):
             raise RuntimeError(msg)
         else:
             subscribe(self, PoseStamped, p["camera_pose_topic"], self._on_camera_pose, LATCHED_QOS)
+        self.pub_estimates = advertise(self, PoseArray, Topics.ESTIMATED_POSES, SENSOR_QOS)
         qos = SENSOR_QOS if p["camera_qos"] == "sensor" else RELIABLE_QOS
         subscribe(self, Image, p["rgb_topic"], lambda m: self._on_frame_part("rgb", m), qos)
         subscribe(self, Image, p["depth_topic"], lambda m: self._on_frame_part("depth", m), qos)
@@ -248,10 +252,30 @@ class PerceptionState(Node):
         est = self.perceiver.update(frame, float(m.sim_time), tcp, rot,
                                     gripper_holds(float(m.gripper_command), float(m.gripper_opening)))
         self.frames_used += 1
+        self._publish_estimates(m, est)
         slots = np.asarray(m.present).size
         return apply_estimates(np.asarray(m.objects, dtype=np.float64).reshape(slots, 3),
                                np.asarray(m.present, dtype=np.float64),
                                np.asarray(m.goals, dtype=np.float64).reshape(slots, 3), est, self.tag_map)
+
+    def _publish_estimates(self, m: ArmObservation, est: dict[str, Any]) -> None:
+        """The camera's object poses of this frame, one per tag-map entity (zeros where lost)."""
+        from physreflect_ros.perception.camera import mat_to_quat
+
+        assert self.tag_map is not None
+        pa = PoseArray()
+        pa.header.stamp, pa.header.frame_id = m.header.stamp, "base"
+        for ent in self.tag_map.entities:
+            pose = Pose()
+            e = est.get(ent.name)
+            if e is not None and e.pos is not None and e.rot is not None:
+                pose.position.x, pose.position.y, pose.position.z = (float(v) for v in e.pos)
+                q = mat_to_quat(e.rot)
+                pose.orientation.w, pose.orientation.x, pose.orientation.y, pose.orientation.z = (float(v) for v in q)
+            else:
+                pose.orientation.w = 0.0
+            pa.poses.append(pose)
+        self.pub_estimates.publish(pa)
 
     # observations ---------------------------------------------------------------------------------
     def _reject(self, why: str) -> None:

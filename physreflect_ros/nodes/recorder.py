@@ -37,6 +37,7 @@ GRAPH_TOPICS: dict[str, tuple[str, str]] = {
     Topics.JOINT_STATES: ("sensor_msgs/msg/JointState", "sensor"),
     Topics.WRENCH: ("geometry_msgs/msg/WrenchStamped", "sensor"),
     Topics.OBJECT_POSES: ("geometry_msgs/msg/PoseArray", "sensor"),
+    Topics.ESTIMATED_POSES: ("geometry_msgs/msg/PoseArray", "sensor"),  # camera perception only
     Topics.OBSERVATION: ("physreflect_msgs/msg/ArmObservation", "reliable"),
     Topics.STATE: ("physreflect_msgs/msg/AbstractState", "reliable"),
     Topics.CANDIDATES: ("physreflect_msgs/msg/CandidateSet", "reliable"),

@@ -80,6 +80,8 @@ def test_camera_run_records_frames_an_independent_reader_decodes_and_equals_in_p
     for topic in CAMERA_TOPICS:  # every CAMERA_RECORD_STRIDE-th frame of one per observation
         assert counts[topic]["written"] == (observations - 1) // CAMERA_RECORD_STRIDE + 1, topic
     assert counts["/camera/overhead/tag_map"]["written"] == 1 and counts["/camera/overhead/pose"]["written"] == 1
+    # the camera's own estimates, one PoseArray per frame (best effort: most of them)
+    assert counts["/perception/object_poses"]["written"] >= observations // 2
 
     # an independent reader (mcap + mcap_ros2) decodes the first frame; it is the scene's step 0
     seed = episode_seed(3, task, 0)
@@ -89,7 +91,7 @@ def test_camera_run_records_frames_an_independent_reader_decodes_and_equals_in_p
     first: dict[str, object] = {}
     with next(bag.glob("*.mcap")).open("rb") as f:
         for _s, channel, _m, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
-                topics=[*CAMERA_TOPICS, "/camera/overhead/tag_map"]):
+                topics=[*CAMERA_TOPICS, "/camera/overhead/tag_map", "/perception/object_poses"]):
             first.setdefault(channel.topic, msg)
     rgb_m, depth_m, info = (first[t] for t in CAMERA_TOPICS)
     assert (rgb_m.encoding, depth_m.encoding) == ("rgb8", "32FC1")
@@ -99,6 +101,10 @@ def test_camera_run_records_frames_an_independent_reader_decodes_and_equals_in_p
     assert np.allclose(depth, env.last_frame.depth)
     assert np.allclose(np.asarray(info.k).reshape(3, 3), camera_model(env.physics, "overhead", info.width,
                                                                        info.height).k)
+    est = first["/perception/object_poses"]
+    truth = env.physics.data.body("target").xpos
+    assert np.linalg.norm([est.poses[0].position.x - truth[0], est.poses[0].position.y - truth[1],
+                           est.poses[0].position.z - truth[2]]) < 0.005
     tags = json.loads(first["/camera/overhead/tag_map"].data)
     assert tags["entities"][0]["name"] == "target" and len(tags["tags"]) % 6 == 0
     env.close()
