@@ -337,4 +337,6 @@ def test_a_hold_that_nothing_ends_ends_the_episode_with_a_named_error(tiny_model
         o = g.client.run_episode(1, 21, max_steps=0, timeout_s=120, alive=kill_once)
         waited = time.monotonic() - killed["at"]
     assert o.reason.startswith("error: no valid command for"), o.reason
-    assert "hold_timeout_s 3" in o.reason and 3.0 <= waited < 15.0, waited
+    # the driver's 3 s run from the last command it got, which the sampler sent a moment before the
+    # kill (this test sees a transition only after it was published): a little under 3 s from the kill
+    assert "hold_timeout_s 3" in o.reason and 2.0 <= waited < 15.0, waited
