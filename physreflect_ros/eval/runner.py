@@ -46,8 +46,10 @@ CONFIG_FILE = "config.json"
 SESSIONS_FILE = "sessions.jsonl"
 MODES = ("in_process", "graph")
 # settings that change what an episode does: a resumed run must match them exactly
-FINGERPRINT_KEYS = ("disturb", "max_steps", "mode", "record_version", "reflector", "execution", "perception")
-FINGERPRINT_DEFAULTS = {"perception": "privileged"}  # keys added later, as runs before them had them
+FINGERPRINT_KEYS = ("disturb", "max_steps", "mode", "record_version", "reflector", "execution", "perception",
+                    "camera")
+# keys added later, with the value the runs before them had
+FINGERPRINT_DEFAULTS: dict[str, Any] = {"perception": "privileged", "camera": {}}
 Log = Callable[[str], None]
 
 
@@ -105,7 +107,7 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         from physreflect_ros.core.errors import ConfigError
-        from physreflect_ros.graph.params import execution_params
+        from physreflect_ros.graph.params import camera_track_params, execution_params
 
         self.out, self.models = Path(self.out), Path(self.models)
         self.reflector = None if self.reflector is None else Path(self.reflector)
@@ -113,6 +115,11 @@ class EvalConfig:
         try:
             # the decision parameters in force: the graph's nodes read the same files
             self.execution, rest = execution_params(self.params_files)
+        except ConfigError as exc:
+            raise EvalConfigError(str(exc)) from None
+        # camera perception's track bounds, as perception_state reads them (none without the camera)
+        try:
+            self.camera = camera_track_params(self.params_files) if self.perception == "camera" else {}
         except ConfigError as exc:
             raise EvalConfigError(str(exc)) from None
         if rest.get("reflector") == "learned" and self.reflector is None:
@@ -166,7 +173,7 @@ class EvalConfig:
             "episode_timeout_s": self.episode_timeout_s, "record_version": RECORD_VERSION,
             "reflector": None if self.reflector is None else str(self.reflector),
             "params_files": [str(f) for f in self.params_files], "execution": dict(self.execution),
-            "ray": self.ray, "perception": self.perception,
+            "ray": self.ray, "perception": self.perception, "camera": dict(self.camera),
         }
 
 
@@ -309,7 +316,8 @@ def run_job(job: Job, cfg_d: Mapping[str, Any]) -> dict[str, Any]:
     col = StepCollector()
     res = run_episode(job.task, job.sim_seed, source=job.source, controller=ctrl, disturbances=cfg_d["disturb"],
                       episode_id=job.episode, max_steps=cfg_d["max_steps"] or None, sink=col,
-                      record_sim_state=False, perception=cfg_d.get("perception", "privileged"))
+                      record_sim_state=False, perception=cfg_d.get("perception", "privileged"),
+                      camera_track=cfg_d.get("camera") or None)
     disturbances = [f"{e['kind']}@{e['step']}" for e in res.events if e.get("kind") != "stage"]
     rec = build_record(
         job, cfg_d, success=res.success, failed=res.failed, steps=res.steps, stage_names=res.stage_names,

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -93,10 +93,12 @@ def run_episode(
     dart_scale: float = 1.0,
     dagger_beta: float = 0.5,
     perception: str = "privileged",
+    camera_track: Mapping[str, float] | None = None,
 ) -> EpisodeResult:
     """Run one episode in-process and return its result; each step's Transition goes to `sink`.
 
-    perception 'camera': the objects in the state come from the rendered RGB-D camera (sim.camera).
+    perception 'camera': the objects in the state come from the rendered RGB-D camera (sim.camera);
+    camera_track: its track bounds (graph.params.camera_track_params; None: the defaults).
     """
     from physreflect_ros.sim.env import make_env
 
@@ -107,7 +109,7 @@ def run_episode(
         msg = f"source {source!r} needs a Controller"
         raise ValueError(msg)
     t0 = time.perf_counter()
-    env = make_env(task, seed, disturbances, mjcf_path, perception=perception)
+    env = make_env(task, seed, disturbances, mjcf_path, perception=perception, camera_track=camera_track)
     env.reset()
     expert = None
     dart = None

@@ -209,3 +209,25 @@ def execution_params(
     if sampler.get("policy_backend", "builtin") != "builtin":
         rest["policy_backend"] = sampler["policy_backend"]
     return execution, rest
+
+
+CAMERA_TRACK_KEYS = ("occluded_max_s", "held_max_s")
+
+
+def camera_track_params(extra_files: Sequence[Path] = (), *, params_dir: Path | None = None) -> dict[str, float]:
+    """perception_state's track bounds in force for params/perception_state.yaml + extra files.
+
+    The in-process runner's camera perception uses them as the node does, so a bound tried in one
+    mode is the bound run in the other; a value the node would refuse is refused here, by name.
+    """
+    pdir = params_dir or default_params_dir()
+    files = [f for f in (pdir / "perception_state.yaml",) if f.is_file()] + [Path(f) for f in extra_files]
+    values = read_node_params(files, ["perception_state"]).values["perception_state"]
+    out = {}
+    for key, default, high in (("occluded_max_s", 1.0, 60.0), ("held_max_s", 10.0, 600.0)):
+        v = values.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= float(v) <= high:
+            msg = f"perception_state: parameter {key!r} must be a number in [0, {high}], got {v!r}"
+            raise ParamsFileError(msg)
+        out[key] = float(v)
+    return out

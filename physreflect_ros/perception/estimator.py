@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from physreflect_ros.perception.camera import CameraError, CameraModel
-from physreflect_ros.perception.tags import DICTIONARY, TagMap
+from physreflect_ros.perception.tags import DICTIONARY, EntitySpec, TagMap
 
 STATUSES = ("fresh", "held", "occluded", "lost")
 MAX_INVALID_DEPTH = 0.5  # a depth image with more invalid pixels than this is refused (REP 118: NaN = none)
@@ -221,17 +221,25 @@ class EntityEstimate:
 
 @dataclass
 class _Track:
-    pos: np.ndarray | None = None
+    pos: np.ndarray | None = None  # the last known pose (seen, or carried by the gripper)
     rot: np.ndarray | None = None
-    seen_at: float = -np.inf
+    known_at: float = -np.inf  # when that pose was last known
+    seen_at: float = -np.inf  # when the object was last seen
     tcp_rel_pos: np.ndarray | None = None  # the pose in the tcp frame at the last sighting
     tcp_rel_rot: np.ndarray | None = None
-    near_tcp: bool = False
+    near_tcp: bool = False  # at the tcp when last seen (or last released: False)
+    attached: bool = False  # in the gripper now
     tag_id: int = -1
 
 
 class ObjectTracker:
-    """A short track per entity: fresh, held (carried by the gripper), occluded, lost."""
+    """A short track per entity: fresh, held (carried by the gripper), occluded, lost.
+
+    Object permanence, within bounds: an object seen at the tcp and then unseen while the gripper
+    holds something is carried with the tcp (held, up to held_max_s since it was last seen); when
+    the gripper opens it stays where it was let go; an object nobody carries keeps its last known
+    pose for occluded_max_s, then it is lost (no pose) until it is seen again.
+    """
 
     def __init__(self, tag_map: TagMap, occluded_max_s: float = 1.0, held_max_s: float = 10.0,
                  hold_radius: float = 0.06) -> None:
@@ -252,30 +260,37 @@ class ObjectTracker:
         for tp in tags:
             if tp.entity not in best or tp.area_px > best[tp.entity].area_px:
                 best[tp.entity] = tp
-        out = {}
-        for e in self.tag_map.entities:
-            tr = self.tracks[e.name]
-            seen = best.get(e.name)
-            if seen is not None:
-                tp = seen
-                tr.pos, tr.rot, tr.seen_at, tr.tag_id = tp.entity_pos, tp.entity_rot, t, tp.tag_id
-                tr.tcp_rel_pos = tcp_rot.T @ (tp.entity_pos - tcp_pos)
-                tr.tcp_rel_rot = tcp_rot.T @ tp.entity_rot
-                tr.near_tcp = float(np.linalg.norm(tp.entity_pos - tcp_pos)) < self.hold_radius
-                out[e.name] = EntityEstimate(e.name, e.slot, "fresh", tr.pos, tr.rot, 0.0, tp.tag_id)
-                continue
-            age = t - tr.seen_at
-            if tr.pos is None:
-                out[e.name] = EntityEstimate(e.name, e.slot, "lost", None, None, float("inf"))
-            elif gripper_closed and tr.near_tcp and age <= self.held_max_s:
-                assert tr.tcp_rel_pos is not None and tr.tcp_rel_rot is not None
-                pos, rot = tcp_pos + tcp_rot @ tr.tcp_rel_pos, tcp_rot @ tr.tcp_rel_rot
-                out[e.name] = EntityEstimate(e.name, e.slot, "held", pos, rot, age, tr.tag_id)
-            elif age <= self.occluded_max_s:
-                out[e.name] = EntityEstimate(e.name, e.slot, "occluded", tr.pos, tr.rot, age, tr.tag_id)
-            else:
-                out[e.name] = EntityEstimate(e.name, e.slot, "lost", None, None, age)
-        return out
+        tcp = (np.asarray(tcp_pos, dtype=np.float64), np.asarray(tcp_rot, dtype=np.float64))
+        return {e.name: self._step(e, best.get(e.name), t, tcp, gripper_closed) for e in self.tag_map.entities}
+
+    def _step(self, ent: EntitySpec, seen: TagPose | None, t: float, tcp: tuple[np.ndarray, np.ndarray],
+              gripper_closed: bool) -> EntityEstimate:
+        name, slot = ent.name, ent.slot
+        tcp_pos, tcp_rot = tcp
+        tr = self.tracks[name]
+        if seen is not None:
+            tr.pos, tr.rot, tr.known_at, tr.seen_at, tr.tag_id = seen.entity_pos, seen.entity_rot, t, t, seen.tag_id
+            tr.tcp_rel_pos = tcp_rot.T @ (seen.entity_pos - tcp_pos)
+            tr.tcp_rel_rot = tcp_rot.T @ seen.entity_rot
+            tr.near_tcp = float(np.linalg.norm(seen.entity_pos - tcp_pos)) < self.hold_radius
+            tr.attached = tr.near_tcp and gripper_closed
+            return EntityEstimate(name, slot, "fresh", tr.pos, tr.rot, 0.0, seen.tag_id)
+        if tr.pos is None:
+            return EntityEstimate(name, slot, "lost", None, None, t - tr.seen_at)
+        unseen = t - tr.seen_at
+        if gripper_closed and (tr.attached or tr.near_tcp) and unseen <= self.held_max_s:
+            assert tr.tcp_rel_pos is not None and tr.tcp_rel_rot is not None
+            tr.attached = True
+            tr.pos, tr.rot, tr.known_at = tcp_pos + tcp_rot @ tr.tcp_rel_pos, tcp_rot @ tr.tcp_rel_rot, t
+            return EntityEstimate(name, slot, "held", tr.pos, tr.rot, unseen, tr.tag_id)
+        if tr.attached and not gripper_closed:  # let go here: it stays where it was put down
+            tr.attached, tr.near_tcp, tr.known_at = False, False, t
+        tr.attached = False
+        if t - tr.known_at <= self.occluded_max_s:
+            return EntityEstimate(name, slot, "occluded", tr.pos, tr.rot, unseen, tr.tag_id)
+        tr.pos = tr.rot = None
+        tr.near_tcp = False
+        return EntityEstimate(name, slot, "lost", None, None, unseen)
 
 
 @dataclass

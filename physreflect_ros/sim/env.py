@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -76,6 +76,7 @@ class Env:
         camera_size: tuple[int, int] = CAMERA_SIZE,
         depth_noise: float = 0.0,
         shadows: bool = False,
+        camera_track: Mapping[str, float] | None = None,
     ) -> None:
         _check_task(task)
         if perception not in PERCEPTION_SOURCES:
@@ -88,6 +89,7 @@ class Env:
         self.camera_size = (int(camera_size[0]), int(camera_size[1]))
         self.depth_noise = float(depth_noise)  # depth std (m) at 1 m, growing with z^2 as a stereo camera's
         self.shadows = bool(shadows)
+        self.camera_track = dict(camera_track or {})  # occluded_max_s, held_max_s of the track
         self.camera_perception: CameraPerception | None = None
         self._rgbd: RgbdRenderer | None = None
         self.last_frame: Frame | None = None
@@ -190,7 +192,7 @@ class Env:
         self.events = list(self._model_events)
         self.task.bind(p)
         if self.perception == "camera":  # after the settle: the clutter's anchors are its resting poses
-            self.camera_perception = CameraPerception(tag_map(self.task))
+            self.camera_perception = self._new_camera_perception()
         obs = self._observe()
         self._history = [obs]
         return obs
@@ -343,6 +345,12 @@ class Env:
             n_stages=len(self.stages),
         )
 
+    def _new_camera_perception(self) -> CameraPerception:
+        """A detector and a fresh track for the task's tags, with this env's track bounds."""
+        track = self.camera_track
+        return CameraPerception(tag_map(self.task), occluded_max_s=float(track.get("occluded_max_s", 1.0)),
+                                held_max_s=float(track.get("held_max_s", 10.0)))
+
     def _camera_objects(self, objs: np.ndarray, present: np.ndarray,
                         goals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The object slots as the camera sees them now (render, detect, track)."""
@@ -430,7 +438,7 @@ class Env:
         self.gripper_cmd = float(s[4])
         self.task.bind(self.physics)
         if self.perception == "camera":  # a restored state starts a fresh track: the old one saw another past
-            self.camera_perception = CameraPerception(tag_map(self.task))
+            self.camera_perception = self._new_camera_perception()
         obs = self._observe()
         self._history = [obs]
 
@@ -542,10 +550,10 @@ def _replanning(env: Env, noise: ExpertNoise) -> Iterator[np.ndarray]:
 
 def make_env(
     task: str, seed: int, disturbances: dist.DisturbanceConfig | str | None = None, mjcf_path: str | None = None,
-    *, perception: str = "privileged",
+    *, perception: str = "privileged", camera_track: Mapping[str, float] | None = None,
 ) -> Env:
     """Build an environment for one of the five tasks (see TASKS); perception 'camera' estimates the objects."""
-    return Env(task, seed, disturbances, mjcf_path, perception=perception)
+    return Env(task, seed, disturbances, mjcf_path, perception=perception, camera_track=camera_track)
 
 
 def make_expert(task: str, noisy: bool = False, rng: np.random.Generator | None = None) -> Expert:

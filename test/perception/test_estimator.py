@@ -135,3 +135,19 @@ def test_apply_estimates_fills_slots_and_competes_for_slot_one() -> None:
     e1 = ObjectTracker(one).update(0.0, [_seen("peg", np.array([0.5, 0.1, 0.03]))], np.zeros(3), np.eye(3), False)
     objs, pres, goals = apply_estimates(np.full((2, 3), 7.0), np.ones(2), np.full((2, 3), 3.0), e1, one)
     assert np.allclose(objs[1], 7.0) and np.allclose(goals, 3.0)
+
+
+def test_a_released_object_stays_where_it_was_let_go_and_a_later_grasp_does_not_pick_it_up() -> None:
+    tr = ObjectTracker(TM, occluded_max_s=2.0, held_max_s=10.0)
+    tcp = np.array([0.5, 0.0, 0.05])
+    tr.update(0.0, [_seen("target", np.array([0.5, 0.0, 0.02]))], tcp, np.eye(3), True)  # grasped, in view
+    carried = tcp + np.array([0.1, 0.0, 0.0])
+    put_down = carried + np.array([0.0, 0.0, -0.03])
+    assert tr.update(0.5, [], carried, np.eye(3), True)["target"].status == "held"
+    # the gripper opens (the tcp has moved on since the last held frame): it was put down at `carried`
+    est = tr.update(0.6, [], carried + np.array([0.0, 0.05, 0.1]), np.eye(3), False)
+    assert est["target"].status == "occluded" and np.allclose(est["target"].pos, put_down)
+    # the gripper closes again near where the object was last seen: nothing says it holds the object
+    est = tr.update(1.0, [], tcp, np.eye(3), True)
+    assert est["target"].status == "occluded" and np.allclose(est["target"].pos, put_down)
+    assert tr.update(2.7, [], tcp, np.eye(3), True)["target"].status == "lost"  # 2 s after it was put down
