@@ -18,6 +18,15 @@ from physreflect_ros.rosenv import apply_ros_env  # noqa: E402
 apply_ros_env()
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _fast_dds_shared_memory() -> None:
+    """Shared memory killed processes left (a graph test kills nodes) never hangs a later test."""
+    from physreflect_ros import shm_guard
+
+    shm_guard.clean_stale()
+    shm_guard.ensure_watchdog(lambda line: sys.stderr.write(line + "\n"))
+
+
 @pytest.fixture
 def ros_environ() -> dict[str, str]:
     """Environment for child processes: loopback discovery and this run's domain id."""

@@ -59,6 +59,7 @@ FLOORS: dict[str, int] = {
     "physreflect_ros.rosenv": 0,
     "physreflect_ros.msgconv": 0,
     "physreflect_ros.parallel": 0,
+    "physreflect_ros.shm_guard": 0,
     "physreflect_ros.policies": 1,
     "physreflect_ros.perception": 1,
     "physreflect_ros.core": 2,

@@ -114,8 +114,16 @@ class Launcher:
         return int(self.env["ROS_DOMAIN_ID"])
 
     def start(self) -> None:
-        """Start every node process."""
+        """Start every node process (after clearing the shared memory killed processes left behind)."""
+        from physreflect_ros import shm_guard
+
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        # a Fast DDS port whose lock a killed process still holds hangs every later graph on its port
+        removed = shm_guard.clean_stale()
+        if removed:
+            self.echo(f"[launch] removed {removed} Fast DDS shared-memory files no live process uses "
+                      "(left by killed processes)")
+        shm_guard.ensure_watchdog(self.echo)
         for node in self.nodes:
             self._spawn(node)
 
