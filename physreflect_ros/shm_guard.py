@@ -1,34 +1,28 @@
-"""Fast DDS shared memory left behind by killed processes: clean it, and release port locks it holds.
+"""Fast DDS shared memory left behind by killed processes: remove what no live process uses.
 
 With ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, rmw_fastrtps always adds Fast DDS's shared-memory
 transport (rmw_fastrtps_shared_cpp/src/participant.cpp: use_builtin_transports = false, then a
 SharedMemTransportDescriptor and a UDPv4 one), whatever FASTDDS_BUILTIN_TRANSPORTS says. Each
 listening port is a segment in /dev/shm with a POSIX named semaphore as its mutex
-(sem.fastrtps_port<N>_mutex). A process SIGKILLed while it holds that mutex (a test's kill -9, a
-launcher's kill after its stop bound, the OOM killer) leaves it locked for good: every later process
-that sends to port N, or opens it, spins in Fast DDS's asynchronous writer thread (`dds.asyn`) and
-the graph never comes up, or never ends. This was the graph tests' intermittent hang
-(docs/experiments.md): posting the stale semaphore by hand let the hung graph go on at once.
+(sem.fastrtps_port<N>_mutex), and each data segment has lock files. A process that is SIGKILLed
+(a test's kill -9, a launcher's kill after its stop bound, the OOM killer) leaves its files behind:
+1096 of them had piled up on this machine, and a later process that gets the same port number
+opens the dead one's port and semaphore. A semaphore left locked by a killed process blocks every
+user of that port (docs/experiments.md, thirteenth session, for what was and was not shown).
 
-Two remedies, both used by graph.launcher.Launcher:
-- `clean_stale(...)`: remove every Fast DDS port and segment that no live process maps or holds open
-  and that is older than a few seconds (what `fastdds shm clean` does for segments, extended to the
-  ports and semaphores it leaves).
-- `PortLockWatchdog`: a thread that releases (sem_post) a port mutex found locked for `stale_s`
-  in a row. A live process holds it only while it opens or closes the port, for microseconds.
+`clean_stale(...)` removes every Fast DDS port and segment that no live process maps or holds open
+and that is older than a few seconds: what `fastdds shm clean` does for segments, extended to the
+ports and semaphores it leaves. graph.launcher.Launcher runs it before it starts a graph, and the
+test session at its start.
 No rclpy here: it runs before a node's first participant exists.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import ctypes.util
 import os
 import re
-import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 SHM_DIR = Path("/dev/shm")
@@ -135,100 +129,3 @@ def clean_stale(shm_dir: Path = SHM_DIR, min_age_s: float = 5.0) -> int:
                 p.unlink()
                 removed += 1
     return removed
-
-
-class _Sem:
-    """sem_open / sem_getvalue / sem_post / sem_close of glibc, by name."""
-
-    def __init__(self) -> None:
-        lib = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        self.open = lib.sem_open
-        self.open.restype = ctypes.c_void_p
-        self.open.argtypes = [ctypes.c_char_p, ctypes.c_int]
-        self.getvalue = lib.sem_getvalue
-        self.getvalue.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_int)]
-        self.post = lib.sem_post
-        self.post.argtypes = [ctypes.c_void_p]
-        self.close = lib.sem_close
-        self.close.argtypes = [ctypes.c_void_p]
-
-    def value(self, name: str) -> tuple[int, ctypes.c_void_p] | None:
-        """(value, handle) of an existing named semaphore, None if it is gone; the caller closes."""
-        h = self.open(("/" + name).encode(), 0)
-        if not h or h == ctypes.c_void_p(-1).value:  # SEM_FAILED
-            return None
-        v = ctypes.c_int(0)
-        if self.getvalue(h, ctypes.byref(v)) != 0:
-            self.close(h)
-            return None
-        return v.value, h
-
-
-class PortLockWatchdog(threading.Thread):
-    """Release Fast DDS port mutexes left locked by a killed process (see the module docstring)."""
-
-    def __init__(self, shm_dir: Path = SHM_DIR, period_s: float = 0.5, stale_s: float = 2.0,
-                 echo: Callable[[str], None] | None = None) -> None:
-        super().__init__(daemon=True, name="shm-port-watchdog")
-        self.shm_dir = shm_dir
-        self.period_s = period_s
-        self.polls = max(2, round(stale_s / period_s))
-        self.echo = echo or (lambda _m: None)
-        self.released: list[str] = []
-        self._stop_event = threading.Event()
-        self._locked_for: dict[str, int] = {}
-        self._sem = _Sem()
-
-    def stop(self) -> None:
-        """End the thread at its next poll."""
-        self._stop_event.set()
-
-    def poll(self) -> None:
-        """One look at every port mutex; release the ones locked for `polls` looks in a row."""
-        try:
-            names = [n for n in os.listdir(self.shm_dir) if n.startswith("sem.fastrtps_port") and n.endswith("_mutex")]
-        except OSError:
-            return
-        seen = set()
-        for n in names:
-            name = n[len("sem."):]
-            got = self._sem.value(name)
-            if got is None:
-                continue
-            value, handle = got
-            try:
-                seen.add(name)
-                if value > 0:
-                    self._locked_for.pop(name, None)
-                    continue
-                k = self._locked_for.get(name, 0) + 1
-                self._locked_for[name] = k
-                if k >= self.polls:
-                    self._sem.post(handle)
-                    self._locked_for.pop(name, None)
-                    self.released.append(name)
-                    self.echo(f"[shm] released Fast DDS port lock {name}: locked for "
-                              f"{k * self.period_s:.1f} s, left by a process killed while it held it")
-            finally:
-                self._sem.close(handle)
-        for name in set(self._locked_for) - seen:
-            self._locked_for.pop(name, None)
-
-    def run(self) -> None:
-        """Poll until stopped."""
-        while not self._stop_event.wait(self.period_s):
-            self.poll()
-
-
-_WATCHDOG: PortLockWatchdog | None = None
-_WATCHDOG_LOCK = threading.Lock()
-
-
-def ensure_watchdog(echo: Callable[[str], None] | None = None) -> PortLockWatchdog:
-    """This process's PortLockWatchdog, started on first use (one per process is enough)."""
-    global _WATCHDOG  # noqa: PLW0603 - one thread per process, started lazily
-    with _WATCHDOG_LOCK:
-        if _WATCHDOG is None or not _WATCHDOG.is_alive():
-            _WATCHDOG = PortLockWatchdog(echo=echo)
-            _WATCHDOG.start()
-        return _WATCHDOG

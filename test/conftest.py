@@ -20,11 +20,10 @@ apply_ros_env()
 
 @pytest.fixture(scope="session", autouse=True)
 def _fast_dds_shared_memory() -> None:
-    """Shared memory killed processes left (a graph test kills nodes) never hangs a later test."""
+    """Start from a /dev/shm without the Fast DDS files of processes killed before (shm_guard)."""
     from physreflect_ros import shm_guard
 
     shm_guard.clean_stale()
-    shm_guard.ensure_watchdog(lambda line: sys.stderr.write(line + "\n"))
 
 
 @pytest.fixture

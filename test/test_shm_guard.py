@@ -1,8 +1,7 @@
-"""Fast DDS shared memory left by killed processes: stale files cleaned, a stale port lock released."""
+"""Fast DDS shared memory left by killed processes: what no live process uses is removed, nothing else."""
 
 from __future__ import annotations
 
-import ctypes
 import fcntl
 import os
 import time
@@ -31,31 +30,3 @@ def test_clean_stale_removes_only_what_no_live_process_uses(tmp_path: Path) -> N
     assert removed == len(stale)
     assert not any(p.exists() for p in stale)
     assert all(p.exists() for p in (*held_open, *locked, *fresh, other))
-
-
-def test_a_port_lock_left_by_a_killed_process_is_released() -> None:
-    libc = ctypes.CDLL(None, use_errno=True)
-    sem_open = libc.sem_open
-    sem_open.restype = ctypes.c_void_p
-    sem_open.argtypes = [ctypes.c_char_p, ctypes.c_int, ctypes.c_uint, ctypes.c_uint]
-    name = f"fastrtps_port{60000 + os.getpid() % 5000}_mutex"
-    libc.sem_unlink(("/" + name).encode())
-    handle = sem_open(("/" + name).encode(), os.O_CREAT | os.O_EXCL, 0o600, 0)  # created locked, nobody to post
-    assert handle
-    try:
-        lines: list[str] = []
-        dog = shm_guard.PortLockWatchdog(period_s=0.05, stale_s=0.2, echo=lines.append)
-        value = ctypes.c_int(-1)
-        for _ in range(3):
-            dog.poll()
-            libc.sem_getvalue(ctypes.c_void_p(handle), ctypes.byref(value))
-            assert value.value == 0, "released too early"
-        dog.poll()
-        libc.sem_getvalue(ctypes.c_void_p(handle), ctypes.byref(value))
-        assert value.value == 1 and name in dog.released
-        assert any(name in line and "killed" in line for line in lines)
-        dog.poll()  # unlocked now: nothing more to do
-        assert dog.released.count(name) == 1
-    finally:
-        libc.sem_close(ctypes.c_void_p(handle))
-        libc.sem_unlink(("/" + name).encode())

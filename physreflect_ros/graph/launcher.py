@@ -118,12 +118,11 @@ class Launcher:
         from physreflect_ros import shm_guard
 
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        # a Fast DDS port whose lock a killed process still holds hangs every later graph on its port
+        # ports and segments of killed processes: a later process given the same port opens them
         removed = shm_guard.clean_stale()
         if removed:
             self.echo(f"[launch] removed {removed} Fast DDS shared-memory files no live process uses "
                       "(left by killed processes)")
-        shm_guard.ensure_watchdog(self.echo)
         for node in self.nodes:
             self._spawn(node)
 
