@@ -23,7 +23,7 @@ perception_state:
     camera_qos: "sensor"
     # camera: how long an observation waits for its frame before it is refused (s) [0.05, 60.0]
     frame_wait_s: 2.0
-    # camera: an object unseen for longer (and not held) is lost (s) [0.0, 60.0]
-    occluded_max_s: 1.0
+    # camera: an object nobody carries, unseen for longer, is lost (s) [0.0, 60.0]
+    occluded_max_s: 30.0
     # camera: a held object unseen for longer is lost (s) [0.0, 600.0]
     held_max_s: 10.0

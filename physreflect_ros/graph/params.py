@@ -224,7 +224,7 @@ def camera_track_params(extra_files: Sequence[Path] = (), *, params_dir: Path | 
     files = [f for f in (pdir / "perception_state.yaml",) if f.is_file()] + [Path(f) for f in extra_files]
     values = read_node_params(files, ["perception_state"]).values["perception_state"]
     out = {}
-    for key, default, high in (("occluded_max_s", 1.0, 60.0), ("held_max_s", 10.0, 600.0)):
+    for key, default, high in (("occluded_max_s", 30.0, 60.0), ("held_max_s", 10.0, 600.0)):
         v = values.get(key, default)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= float(v) <= high:
             msg = f"perception_state: parameter {key!r} must be a number in [0, {high}], got {v!r}"

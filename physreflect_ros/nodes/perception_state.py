@@ -69,7 +69,7 @@ PARAMS = (
           "or reliable (every frame, as the simulated graph publishes them)", choices=("sensor", "reliable")),
     Param("frame_wait_s", 2.0, "camera: how long an observation waits for its frame before it is refused (s)",
           low=0.05, high=60.0),
-    Param("occluded_max_s", 1.0, "camera: an object unseen for longer (and not held) is lost (s)",
+    Param("occluded_max_s", 30.0, "camera: an object nobody carries, unseen for longer, is lost (s)",
           low=0.0, high=60.0),
     Param("held_max_s", 10.0, "camera: a held object unseen for longer is lost (s)", low=0.0, high=600.0),
 )

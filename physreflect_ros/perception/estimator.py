@@ -30,6 +30,9 @@ MAX_PLANE_RESIDUAL = 0.004  # m; depth samples further off their plane are not a
 _INSET = 0.55  # depth samples at this fraction of the way from the centre to each corner
 
 
+# an object nobody carries keeps its last pose this long unseen (s): chosen on development seed 556,
+# where 1 s lost the object in the closing drawer and drawer_cycle fell from 62.5% to 37.5% (base)
+OCCLUDED_MAX_S = 30.0
 MIN_HELD_OPENING = 0.004  # m: fingers closed on nothing meet; something held keeps them apart
 
 
@@ -241,7 +244,7 @@ class ObjectTracker:
     pose for occluded_max_s, then it is lost (no pose) until it is seen again.
     """
 
-    def __init__(self, tag_map: TagMap, occluded_max_s: float = 1.0, held_max_s: float = 10.0,
+    def __init__(self, tag_map: TagMap, occluded_max_s: float = OCCLUDED_MAX_S, held_max_s: float = 10.0,
                  hold_radius: float = 0.06) -> None:
         self.tag_map = tag_map
         self.occluded_max_s = occluded_max_s
@@ -298,7 +301,7 @@ class CameraPerception:
     """Detector + tracker, and what they change in an observation's object slots."""
 
     tag_map: TagMap
-    occluded_max_s: float = 1.0
+    occluded_max_s: float = OCCLUDED_MAX_S
     held_max_s: float = 10.0
     detector: TagDetector = field(init=False)
     tracker: ObjectTracker = field(init=False)

@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 
 from physreflect_ros.perception.estimator import (
+    OCCLUDED_MAX_S,
     CameraPerception,
     EntityEstimate,
     Frame,
@@ -348,7 +349,7 @@ class Env:
     def _new_camera_perception(self) -> CameraPerception:
         """A detector and a fresh track for the task's tags, with this env's track bounds."""
         track = self.camera_track
-        return CameraPerception(tag_map(self.task), occluded_max_s=float(track.get("occluded_max_s", 1.0)),
+        return CameraPerception(tag_map(self.task), occluded_max_s=float(track.get("occluded_max_s", OCCLUDED_MAX_S)),
                                 held_max_s=float(track.get("held_max_s", 10.0)))
 
     def _camera_objects(self, objs: np.ndarray, present: np.ndarray,

@@ -104,13 +104,13 @@ def test_camera_track_bounds_come_from_perception_state_params_in_process_too(tm
     from physreflect_ros.graph.params import camera_track_params
     from physreflect_ros.sim.env import make_env
 
-    assert camera_track_params() == {"occluded_max_s": 1.0, "held_max_s": 10.0}  # params/perception_state.yaml
-    f = _file(tmp_path, {"perception_state": {"occluded_max_s": 30.0}})
+    assert camera_track_params() == {"occluded_max_s": 30.0, "held_max_s": 10.0}  # params/perception_state.yaml
+    f = _file(tmp_path, {"perception_state": {"occluded_max_s": 5.0}})
     cfg = EvalConfig(params_files=(f,), perception="camera", out=tmp_path / "c")
-    assert cfg.camera == {"occluded_max_s": 30.0, "held_max_s": 10.0} and cfg.to_dict()["camera"] == cfg.camera
+    assert cfg.camera == {"occluded_max_s": 5.0, "held_max_s": 10.0} and cfg.to_dict()["camera"] == cfg.camera
     assert EvalConfig(params_files=(f,), out=tmp_path / "p").camera == {}  # privileged: no camera
     env = make_env("shelf_insert", 1, perception="camera", camera_track=cfg.camera)
-    assert env.camera_perception is not None and env.camera_perception.tracker.occluded_max_s == 30.0
+    assert env.camera_perception is not None and env.camera_perception.tracker.occluded_max_s == 5.0
     env.close()
     bad = _file(tmp_path, {"perception_state": {"held_max_s": -1.0}}, "bad.yaml")
     with pytest.raises(EvalConfigError, match="'held_max_s' must be a number in"):
