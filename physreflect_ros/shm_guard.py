@@ -7,8 +7,9 @@ listening port is a segment in /dev/shm with a POSIX named semaphore as its mute
 (sem.fastrtps_port<N>_mutex), and each data segment has lock files. A process that is SIGKILLed
 (a test's kill -9, a launcher's kill after its stop bound, the OOM killer) leaves its files behind:
 1096 of them had piled up on this machine, and a later process that gets the same port number
-opens the dead one's port and semaphore. A semaphore left locked by a killed process blocks every
-user of that port (docs/experiments.md, thirteenth session, for what was and was not shown).
+opens the dead one's port and semaphore. This is hygiene, not the fix of the graph tests'
+intermittent start-up hang: that one was also seen with only fresh files, a livelock between live
+participants (docs/experiments.md, thirteenth session).
 
 `clean_stale(...)` removes every Fast DDS port and segment that no live process maps or holds open
 and that is older than a few seconds: what `fastdds shm clean` does for segments, extended to the
