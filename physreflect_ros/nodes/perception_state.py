@@ -109,12 +109,10 @@ class PerceptionState(Node):
 
         p = self.params
         self.frames: dict[tuple[int, int], dict[str, Any]] = {}
-        self.pending: deque[tuple[ArmObservation, float]] = deque()
+        self.pending: deque[tuple[ArmObservation, dict[str, np.ndarray], float]] = deque()
         self.tag_map: TagMap | None = None
-        self.tag_map_episode = -1
         self.cam_pose: tuple[np.ndarray, np.ndarray] | None = None
         self.perceiver: Any = None
-        self.frames_used = 0
         if p["tag_map_file"]:
             import yaml
 
@@ -162,25 +160,21 @@ class PerceptionState(Node):
         except (ValueError, TagMapError, TypeError) as exc:
             self.rejects("tag_map", f"tag map refused: {exc}")
             return
-        self.tag_map_episode = int(d.get("episode_id", -1))
         self.perceiver = None  # a new scene: a new detector and track
         self._drain()
 
     def _on_frame_part(self, part: str, m: Image | CameraInfo) -> None:
         """Check one part of a frame as it arrives (a malformed one is refused here, by name) and keep it."""
-        from physreflect_ros.perception.camera import CameraError, decode_image
+        from physreflect_ros.perception.camera import CameraError, CameraModel, decode_image
         from physreflect_ros.perception.estimator import check_depth
 
         try:
             if isinstance(m, CameraInfo):
-                k = np.asarray(m.k, dtype=np.float64)
                 if any(abs(float(d)) > 1e-9 for d in m.d):
                     msg = "CameraInfo has distortion: subscribe to the rectified image (image_rect), with D = 0"
                     raise CameraError(msg)
-                if k.size != 9 or not np.all(np.isfinite(k)) or k[0] <= 0 or k[4] <= 0 or m.width == 0 or m.height == 0:
-                    msg = (f"CameraInfo needs a finite K with fx, fy > 0 and a size, got K {k.tolist()}, "
-                           f"{m.width}x{m.height}")
-                    raise CameraError(msg)
+                # the camera model's own checks of K and the size; the pose is applied when the frame is used
+                CameraModel.from_camera_info(m.width, m.height, np.asarray(m.k), np.eye(3), np.zeros(3))
                 value: Any = m
             else:
                 value = decode_image(m.encoding, m.height, m.width, m.step, m.data, is_bigendian=bool(m.is_bigendian))
@@ -203,8 +197,8 @@ class PerceptionState(Node):
 
     def _expire(self) -> None:
         now = time.monotonic()
-        while self.pending and now - self.pending[0][1] > float(self.params["frame_wait_s"]):
-            m, _ = self.pending.popleft()
+        while self.pending and now - self.pending[0][2] > float(self.params["frame_wait_s"]):
+            m, _, _ = self.pending.popleft()
             parts = sorted(self.frames.get(_key(m.header.stamp), {}))
             why = ("no tag map yet" if self.tag_map is None else "no camera pose yet" if self.cam_pose is None
                    else f"no complete camera frame (got {parts or 'nothing'} of rgb, depth, info)")
@@ -215,17 +209,17 @@ class PerceptionState(Node):
     def _drain(self) -> None:
         """Process waiting observations in order while the head one has its frame."""
         while self.pending:
-            m, _ = self.pending[0]
+            m, arrays, _ = self.pending[0]
             parts = self.frames.get(_key(m.header.stamp), {})
             if self.tag_map is None or self.cam_pose is None or len(parts) < 3:
                 return
             self.pending.popleft()
             self.frames.pop(_key(m.header.stamp), None)
-            objects = self._camera_objects(m, parts)
+            objects = self._camera_objects(m, arrays, parts)
             if objects is not None:
-                self._process(m, *objects)
+                self._process(m, arrays, *objects)
 
-    def _camera_objects(self, m: ArmObservation,
+    def _camera_objects(self, m: ArmObservation, arrays: dict[str, np.ndarray],
                         parts: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         from physreflect_ros.perception.camera import CameraError, CameraModel
         from physreflect_ros.perception.estimator import (
@@ -247,16 +241,12 @@ class PerceptionState(Node):
         if self.perceiver is None or m.step_id == 0 or m.episode_id != self.episode_id:
             self.perceiver = CameraPerception(self.tag_map, float(self.params["occluded_max_s"]),
                                               float(self.params["held_max_s"]))
-        tcp = np.asarray(m.tcp_pos, dtype=np.float64)
-        rot = np.asarray(m.tcp_mat, dtype=np.float64).reshape(3, 3)
-        est = self.perceiver.update(frame, float(m.sim_time), tcp, rot,
+        est = self.perceiver.update(frame, float(m.sim_time), arrays["tcp_pos"], arrays["tcp_mat"],
                                     gripper_holds(float(m.gripper_command), float(m.gripper_opening)))
-        self.frames_used += 1
         self._publish_estimates(m, est)
-        slots = np.asarray(m.present).size
-        return apply_estimates(np.asarray(m.objects, dtype=np.float64).reshape(slots, 3),
-                               np.asarray(m.present, dtype=np.float64),
-                               np.asarray(m.goals, dtype=np.float64).reshape(slots, 3), est, self.tag_map)
+        slots = arrays["present"].size
+        return apply_estimates(arrays["objects"].reshape(slots, 3), arrays["present"],
+                               arrays["goals"].reshape(slots, 3), est, self.tag_map)
 
     def _publish_estimates(self, m: ArmObservation, est: dict[str, Any]) -> None:
         """The camera's object poses of this frame, one per tag-map entity (zeros where lost)."""
@@ -305,17 +295,18 @@ class PerceptionState(Node):
         if self.camera:
             if any(p[0].episode_id == m.episode_id and p[0].step_id == m.step_id for p in self.pending):
                 return  # a re-send of an observation still waiting for its frame
-            self.pending.append((m, time.monotonic()))
+            self.pending.append((m, arrays, time.monotonic()))
             while len(self.pending) > _MAX_PENDING:
-                old, _ = self.pending.popleft()
+                old, _, _ = self.pending.popleft()
                 self._reject(f"step {old.step_id}: more than {_MAX_PENDING} observations wait for camera frames")
             self._drain()
             return
-        self._process(m, arrays["objects"].reshape(slots, 3), arrays["present"], arrays["goals"].reshape(slots, 3))
+        self._process(m, arrays, arrays["objects"].reshape(slots, 3), arrays["present"],
+                      arrays["goals"].reshape(slots, 3))
 
-    def _process(self, m: ArmObservation, objects: np.ndarray, present: np.ndarray, goals: np.ndarray) -> None:
-        """Append the observation (with its object slots) to the history; publish the state at a decision."""
-        a = {k: np.asarray(getattr(m, k), dtype=np.float64) for k in _SIZES}
+    def _process(self, m: ArmObservation, a: dict[str, np.ndarray], objects: np.ndarray, present: np.ndarray,
+                 goals: np.ndarray) -> None:
+        """Append the observation (its checked arrays, these object slots) to the history; publish s_t at a decision."""
         obs = Obs(
             step=int(m.step_id), time=float(m.sim_time), task=m.task, qpos=a["qpos"], qvel=a["qvel"],
             tcp_pos=a["tcp_pos"], tcp_mat=a["tcp_mat"].reshape(3, 3),

@@ -263,7 +263,7 @@ class ObjectTracker:
         for tp in tags:
             if tp.entity not in best or tp.area_px > best[tp.entity].area_px:
                 best[tp.entity] = tp
-        tcp = (np.asarray(tcp_pos, dtype=np.float64), np.asarray(tcp_rot, dtype=np.float64))
+        tcp = (np.asarray(tcp_pos, dtype=np.float64), np.asarray(tcp_rot, dtype=np.float64).reshape(3, 3))
         return {e.name: self._step(e, best.get(e.name), t, tcp, gripper_closed) for e in self.tag_map.entities}
 
     def _step(self, ent: EntitySpec, seen: TagPose | None, t: float, tcp: tuple[np.ndarray, np.ndarray],
@@ -306,26 +306,18 @@ class CameraPerception:
     detector: TagDetector = field(init=False)
     tracker: ObjectTracker = field(init=False)
     last_latency_s: float = 0.0
-    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STATUSES, 0))
 
     def __post_init__(self) -> None:
         self.detector = TagDetector(self.tag_map)
         self.tracker = ObjectTracker(self.tag_map, self.occluded_max_s, self.held_max_s)
-
-    def reset(self) -> None:
-        """A new episode: every track forgotten."""
-        self.tracker.reset()
 
     def update(self, frame: Frame, t: float, tcp_pos: np.ndarray, tcp_rot: np.ndarray,
                gripper_closed: bool) -> dict[str, EntityEstimate]:
         """Detect, estimate and track; the per-frame cost is kept in last_latency_s."""
         t0 = time.perf_counter()
         tags = self.detector.detect(frame)
-        est = self.tracker.update(t, tags, np.asarray(tcp_pos, dtype=np.float64),
-                                  np.asarray(tcp_rot, dtype=np.float64).reshape(3, 3), gripper_closed)
+        est = self.tracker.update(t, tags, tcp_pos, tcp_rot, gripper_closed)
         self.last_latency_s = time.perf_counter() - t0
-        for e in est.values():
-            self.counts[e.status] += 1
         return est
 
 

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from physreflect_ros.perception.estimator import STATUSES
 from physreflect_ros.sim.env import CAMERA_SIZE, Env
 from physreflect_ros.sim.tasks import TASKS
 
@@ -28,7 +29,7 @@ def task_pose_errors(task: str, episodes: int, seed: int, *, size: tuple[int, in
     env = Env(task, seed, perception="camera", camera_size=size, depth_noise=depth_noise, shadows=shadows)
     pos: dict[str, list[float]] = {"fresh": [], "held": [], "occluded": []}
     rot: dict[str, list[float]] = {"fresh": [], "held": [], "occluded": []}
-    status = {"fresh": 0, "held": 0, "occluded": 0, "lost": 0}
+    status = dict.fromkeys(STATUSES, 0)
     slot_steps, slot_lost, frames = 0, 0, 0
     render_ms: list[float] = []
     percept_ms: list[float] = []

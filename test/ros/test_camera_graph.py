@@ -17,17 +17,13 @@ import numpy as np
 import pytest
 import rclpy
 
-from physreflect_ros.bag.plain import from_rosbags, to_rosbags
 from physreflect_ros.bag.reader import is_finalized, read_metadata
-from physreflect_ros.bag.typestore import typestore
 from physreflect_ros.graph.launcher import Launcher
 from physreflect_ros.graph.specs import CAMERA_RECORD_STRIDE, graph_specs
 from physreflect_ros.nodes.episode_client import EpisodeClient
 from physreflect_ros.rosenv import pick_domain_id
 
 pytestmark = pytest.mark.graph
-STORE = typestore()
-TRANSITION = "physreflect_msgs/msg/Transition"
 CAMERA_TOPICS = ("/camera/overhead/color/image_raw", "/camera/overhead/aligned_depth_to_color/image_raw",
                  "/camera/overhead/color/camera_info")
 
@@ -36,24 +32,11 @@ def _domain(k: int) -> int:
     return pick_domain_id(os.getpid() + 31 * k)
 
 
-def _in_process_camera(models: Path, variant: str, task: str, seed: int, max_steps: int) -> list[dict]:
-    from physreflect_ros.core.controller import ExecutionConfig
-    from physreflect_ros.graph.episode import run_episode
-    from physreflect_ros.graph.factory import load_controller
-
-    ctrl = load_controller(models, ExecutionConfig(variant=variant))
-    recs: list[dict] = []
-    run_episode(task, seed, controller=ctrl, episode_id=1, max_steps=max_steps,
-                sink=lambda _t, _ty, p, _s: recs.append(p), perception="camera")
-    return [from_rosbags(STORE.deserialize_cdr(STORE.serialize_cdr(to_rosbags(r, TRANSITION, STORE), TRANSITION),
-                                               TRANSITION), STORE) for r in recs]
-
-
 def test_camera_run_records_frames_an_independent_reader_decodes_and_equals_in_process(
         tiny_models: Path, tmp_path: Path, ros_environ: dict[str, str]) -> None:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
-    from test_graph import _assert_same_transitions, _decode
+    from test_graph import _assert_same_transitions, _decode, _in_process
 
     from physreflect_ros.graph.episode import episode_seed
     from physreflect_ros.sim.camera import camera_model
@@ -110,7 +93,7 @@ def test_camera_run_records_frames_an_independent_reader_decodes_and_equals_in_p
     env.close()
     # and the whole episode is the in-process camera runner's, transition for transition
     _assert_same_transitions(_decode(bag, "/physreflect/transition"),
-                             _in_process_camera(tiny_models, "base", task, seed, steps))
+                             _in_process(tiny_models, "base", task, seed, steps, perception="camera"))
 
 
 def test_malformed_frames_are_refused_and_a_missing_camera_info_holds_the_driver(

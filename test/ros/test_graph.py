@@ -41,7 +41,8 @@ def _decode(bag: Path, topic: str) -> list[dict]:
     return out
 
 
-def _in_process(models: Path, variant: str, task: str, seed: int, max_steps: int, episode_id: int = 1) -> list[dict]:
+def _in_process(models: Path, variant: str, task: str, seed: int, max_steps: int, episode_id: int = 1,
+                perception: str = "privileged") -> list[dict]:
     from physreflect_ros.core.controller import ExecutionConfig
     from physreflect_ros.graph.episode import run_episode
     from physreflect_ros.graph.factory import load_controller
@@ -49,7 +50,7 @@ def _in_process(models: Path, variant: str, task: str, seed: int, max_steps: int
     ctrl = load_controller(models, ExecutionConfig(variant=variant))
     recs: list[dict] = []
     run_episode(task, seed, controller=ctrl, episode_id=episode_id, max_steps=max_steps,
-                sink=lambda _t, _ty, p, _s: recs.append(p))
+                sink=lambda _t, _ty, p, _s: recs.append(p), perception=perception)
     # through the same CDR as the bag, so float32 fields compare exactly
     return [from_rosbags(STORE.deserialize_cdr(STORE.serialize_cdr(to_rosbags(r, TRANSITION, STORE), TRANSITION),
                                                TRANSITION), STORE) for r in recs]
