@@ -4,7 +4,8 @@ Run: ros2 launch physreflect_ros physreflect.launch.py task:=drawer_cycle varian
 
 Starts the same nodes with the same parameter files as `physreflect launch`. Arguments:
 task, variant, bag_path. The DDS environment (ROS_AUTOMATIC_DISCOVERY_RANGE, ROS_DOMAIN_ID) is
-taken from the shell, as with any ROS launch.
+taken from the shell, as with any ROS launch; without a Fast DDS profile of the user's (or static
+peers), ours is set, as `physreflect launch` does (physreflect_ros/rosenv.py).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from launch import LaunchDescription
+from physreflect_ros.rosenv import LOOPBACK_PROFILE, PEERS_VAR, PROFILE_VAR
 
 NODES = ("arm_driver", "perception_state", "policy_sampler", "feasibility_scorer", "reflector", "recorder")
 
@@ -44,4 +46,8 @@ def generate_launch_description() -> LaunchDescription:
     env = SetEnvironmentVariable(
         "ROS_AUTOMATIC_DISCOVERY_RANGE", os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     )
-    return LaunchDescription([env, *args, *nodes])
+    dds = [env]
+    # user data over UDP on 127.0.0.1, not Fast DDS shared memory (physreflect_ros/fastdds_loopback.xml)
+    if not os.environ.get(PROFILE_VAR) and not os.environ.get(PEERS_VAR, "").strip():
+        dds.append(SetEnvironmentVariable(PROFILE_VAR, LOOPBACK_PROFILE))
+    return LaunchDescription([*dds, *args, *nodes])

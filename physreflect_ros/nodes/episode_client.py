@@ -128,8 +128,10 @@ class EpisodeClient(Node):
         return out
 
     def graph_ready(self) -> bool:
-        """Every node of the loop is up: the driver and the recorder listen, the decision nodes publish."""
-        return not self.missing_peers()
+        """Every node of the loop is up: the driver and the recorder listen, the decision nodes publish,
+        and our own command writer has matched the driver's reader (the graph cache can list a reader
+        before this process's writer matches it, and a START published then is never delivered)."""
+        return not self.missing_peers() and self.pub.get_subscription_count() >= 1
 
     def recorder_ready(self, name: str = "recorder") -> bool:
         """The recorder node subscribes to the loop's topics (checked by node name, so another

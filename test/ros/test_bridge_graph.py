@@ -232,8 +232,10 @@ def test_bridge_runs_episodes_for_a_robot_driver(tmp_path: Path) -> None:
         return next((s for s in status if s.episode_id == episode and s.event == EpisodeStatus.EVENT_END), None)
 
     try:
-        spin_until(lambda: node.count_subscribers(Topics.ACTION) >= 1 and node.count_publishers(TRAJECTORY_TOPIC) >= 1
-                   and node.count_subscribers(Topics.EPISODE_COMMAND) >= 1, 60, "the bridge to come up")
+        # matched by our own writers, not only seen on the graph: a reader the graph cache lists may not
+        # be matched by this process's writer yet, and a command published then is never delivered
+        spin_until(lambda: pub_seg.get_subscription_count() >= 1 and node.count_publishers(TRAJECTORY_TOPIC) >= 1
+                   and pub_cmd.get_subscription_count() >= 1, 60, "the bridge to come up")
         spin_until(lambda: bool(status), 10, "the bridge's idle status")
         pub_cmd.publish(EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=1, seed=3, max_steps=4))
         spin_until(lambda: any(o.decision_step == 0 for o in obs), 10, "observation 0")
