@@ -135,7 +135,7 @@ class _EpisodeTally:
         try:
             from physreflect_ros.bag.typestore import store_for
 
-            msg = store_for(m).deserialize_cdr(m.data, m.typename)
+            msg: Any = store_for(m).deserialize_cdr(m.data, m.typename)
         except Exception:  # a bag from elsewhere with another definition: no episode rows, no crash
             return
         eid = int(msg.episode_id)

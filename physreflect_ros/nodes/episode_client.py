@@ -125,13 +125,17 @@ class EpisodeClient(Node):
             n = self.count_subscribers(topic) if role == "subscriber" else self.count_publishers(topic)
             if n < 1:
                 out.append(f"{who} (no {role} on {topic})")
+        if not out and self.pub.get_subscription_count() < 1:
+            # the graph cache can list a reader before this process's writer matches it, and a START
+            # published then is never delivered
+            out.append(f"arm_driver (or trajectory_bridge) (seen, but our {Topics.EPISODE_COMMAND} writer has not "
+                       "matched its reader yet)")
         return out
 
     def graph_ready(self) -> bool:
         """Every node of the loop is up: the driver and the recorder listen, the decision nodes publish,
-        and our own command writer has matched the driver's reader (the graph cache can list a reader
-        before this process's writer matches it, and a START published then is never delivered)."""
-        return not self.missing_peers() and self.pub.get_subscription_count() >= 1
+        and our own command writer has matched the driver's reader."""
+        return not self.missing_peers()
 
     def recorder_ready(self, name: str = "recorder") -> bool:
         """The recorder node subscribes to the loop's topics (checked by node name, so another

@@ -1,12 +1,13 @@
 """Eval episodes as Ray tasks: the same records as the local workers, on a Ray head this test starts.
 
-The head is a `ray start --head --block` process of this test (2 CPUs, bound for loopback use),
-ended by its PID, so nothing of it outlives the test.
+The head is a `ray start --head --block` process of this test (2 CPUs, bound for loopback use, with
+a token of its own), ended by its PID, so nothing of it outlives the test.
 """
 
 from __future__ import annotations
 
 import os
+import secrets
 import socket
 import subprocess
 import sys
@@ -33,8 +34,16 @@ def _free_port() -> int:
 @pytest.fixture(scope="module")
 def ray_head(tmp_path_factory: pytest.TempPathFactory):
     port = _free_port()
+    # Ray 2.61 starts a head in token-authentication mode unless told otherwise, and refuses to start
+    # without a token: the head and this process (its client) share one made for this test
+    folder = tmp_path_factory.mktemp("ray")
+    token = folder / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    saved = os.environ.get("RAY_AUTH_TOKEN_PATH")
+    os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-    log = tmp_path_factory.mktemp("ray") / "head.log"
+    log = folder / "head.log"
     exe = Path(sys.executable).with_name("ray")
     with log.open("w") as f:
         proc = subprocess.Popen([str(exe), "start", "--head", "--num-cpus", "2", "--node-ip-address", "127.0.0.1",
@@ -66,6 +75,10 @@ def ray_head(tmp_path_factory: pytest.TempPathFactory):
         rec = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
         if rec.is_file() and rec.read_text().strip().endswith(f":{port}"):
             rec.unlink()
+        if saved is None:
+            os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
+        else:
+            os.environ["RAY_AUTH_TOKEN_PATH"] = saved
 
 
 def _cfg(out: Path, **kw) -> runner.EvalConfig:
