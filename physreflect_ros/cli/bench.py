@@ -5,6 +5,7 @@
   replay     replay's transitions/s against a bare rosbags read of the same bags (also: replay --bench)
   parallel   one eval on local workers and on Ray: wall times, their ratio, identical records
   selection  the outcome oracle over the policy's candidates: the headroom of any verifier
+  recovery   the expert recovers after each push or flag: the headroom of any reflection layer
   perception the camera's object poses against the simulator's truth: error, lost objects, cost per frame
 
 `bench graph`:
@@ -131,6 +132,25 @@ def register(subparsers: Any) -> None:
                           "in DIR (the same states and candidates)")
     sel.add_argument("--json", action="store_true", help="print the summary as JSON")
     sel.set_defaults(func=run_selection_bench)
+    rc = sub.add_parser(
+        "recovery", help="headroom of reflection: the re-planning expert recovers after each push or discrepancy flag",
+        description=module_doc("physreflect_ros.eval.recovery"), formatter_class=argparse.RawDescriptionHelpFormatter)
+    rc.add_argument("--tasks", default="drawer_cycle,lid_open",
+                    help="comma list of tasks with a re-planning expert (default drawer_cycle,lid_open)")
+    rc.add_argument("--seed", type=int, default=562, help="base seed of the scenes (default 562, a development seed)")
+    rc.add_argument("--episodes", type=int, default=20, help="episodes per task and mode (default 20)")
+    rc.add_argument("--modes", default=",".join(("base", "push", "flag", "expert")),
+                    help="comma list of base, push, flag, expert (default all)")
+    rc.add_argument("--steps", type=int, default=40, help="control steps the expert acts after a trigger (default 40)")
+    rc.add_argument("--disturb", choices=LEVEL_NAMES, default="push", help="disturbance level (default push)")
+    rc.add_argument("--max-steps", type=int, default=0, help="step cap per episode (0 = the task's own)")
+    rc.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    rc.add_argument("--models", type=Path, default=Path("models"), help="checkpoint folder")
+    rc.add_argument("--params", type=Path, action="append", default=[], metavar="FILE",
+                    help="parameter file read after params/<node>.yaml, as eval does")
+    rc.add_argument("--out", type=Path, default=None, help="write episodes.jsonl and summary.json here")
+    rc.add_argument("--json", action="store_true", help="print the summary as JSON")
+    rc.set_defaults(func=run_recovery_bench)
     pc = sub.add_parser(
         "perception", help="camera object poses against the simulator's truth: error, lost share, cost per frame",
         description=PERCEPTION_DOC,
@@ -264,6 +284,63 @@ def run_selection_bench(args: argparse.Namespace) -> int:
         print(format_table(summary))
         print(f"wall {summary['config']['wall_s']} s; success in %, Wilson 95% CI; AUROC of E_feas (E1: the executed "
               "step alone) for bad vs good candidates on the oracle's states; rho: mean within-state Spearman")
+    return 0
+
+
+def run_recovery_bench(args: argparse.Namespace) -> int:
+    """Run the recovery study and print per task: success per mode and its paired difference from base."""
+    import sys
+
+    from tqdm import tqdm
+
+    from physreflect_ros.core.errors import ConfigError
+    from physreflect_ros.eval.errors import EvalConfigError
+    from physreflect_ros.eval.records import TASKS, jsonable
+    from physreflect_ros.eval.recovery import MODES, RecoveryConfig, format_table, run_study, summarize
+    from physreflect_ros.eval.runner import parse_names
+    from physreflect_ros.graph.params import execution_params
+
+    try:
+        tasks = parse_names(args.tasks, TASKS, "task")
+        modes = parse_names(args.modes, MODES, "mode")
+        execution, _ = execution_params(args.params)
+        cfg = RecoveryConfig(tasks, args.seed, args.episodes, modes, args.steps, args.disturb, args.max_steps,
+                             args.workers, str(args.models), tuple(sorted(execution.items())))
+    except (ConfigError, EvalConfigError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    log = None
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        log = (args.out / "episodes.jsonl").open("w", encoding="utf-8")
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(cfg.jobs()), desc="bench recovery", unit="ep", file=sys.stderr, dynamic_ncols=True)
+
+    def on_episode(rec: dict[str, Any]) -> None:
+        bar.set_postfix_str(f"{rec['task']}/{rec['mode']}", refresh=False)
+        bar.update(1)
+        if log is not None:
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+
+    try:
+        records = run_study(cfg, on_episode)
+    finally:
+        bar.close()
+        if log is not None:
+            log.close()
+    summary = summarize(records, tasks, modes)
+    summary["config"] = {"tasks": list(tasks), "seed": cfg.seed, "episodes": cfg.episodes, "modes": list(modes),
+                         "steps": cfg.steps, "disturb": cfg.disturb, "max_steps": cfg.max_steps, "models": cfg.models,
+                         "execution": execution, "wall_s": round(time.perf_counter() - t0, 1)}
+    if args.out is not None:
+        (args.out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2) + "\n")
+    if args.json:
+        print(json.dumps(jsonable(summary)))
+    else:
+        print(format_table(summary))
+        print(f"wall {summary['config']['wall_s']} s; success in %, Wilson 95% CI, then the paired difference from "
+              "base in points with its bootstrap 95% CI")
     return 0
 
 

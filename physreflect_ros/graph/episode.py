@@ -35,6 +35,26 @@ Sink = Callable[[str, str, dict[str, Any], int], None]
 # the policy drops the object or closes on nothing its labels are the recovery, not the rest of a
 # script that assumes the object is still in hand
 SOURCES = ("policy", "expert", "noisy_expert", "dart", "dagger")
+# what hands the arm to the re-planning expert in a policy episode (eval.recovery's headroom study)
+TAKEOVER_TRIGGERS = ("push", "flag")
+
+
+@dataclass(frozen=True)
+class Takeover:
+    """A recovery by the re-planning expert: after each trigger it acts for `steps` control steps,
+    planning from the state it finds, and then the policy goes on.
+
+    trigger 'push': a push fired in the step (a detector that never misses nor errs);
+    'flag': the step's delta_t exceeded tau_delta (the method's own discrepancy test).
+    """
+
+    trigger: str
+    steps: int
+
+    def __post_init__(self) -> None:
+        if self.trigger not in TAKEOVER_TRIGGERS or self.steps < 1:
+            msg = f"takeover needs a trigger in {TAKEOVER_TRIGGERS} and steps >= 1, got {self.trigger!r}, {self.steps}"
+            raise ValueError(msg)
 
 
 @dataclass
@@ -62,6 +82,8 @@ class EpisodeResult:
     decision_ms: list[float] = field(default_factory=list)
     energies: list[float] = field(default_factory=list)
     delta_norms: list[float] = field(default_factory=list)
+    takeovers: int = 0  # recoveries the re-planning expert started (Takeover)
+    expert_steps: int = 0  # steps it acted in them
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary (no per-step lists)."""
@@ -94,11 +116,13 @@ def run_episode(
     dagger_beta: float = 0.5,
     perception: str = "privileged",
     camera_track: Mapping[str, float] | None = None,
+    takeover: Takeover | None = None,
 ) -> EpisodeResult:
     """Run one episode in-process and return its result; each step's Transition goes to `sink`.
 
     perception 'camera': the objects in the state come from the rendered RGB-D camera (sim.camera);
     camera_track: its track bounds (graph.params.camera_track_params; None: the defaults).
+    takeover (source 'policy' only): the re-planning expert recovers after each trigger.
     """
     from physreflect_ros.sim.env import make_env
 
@@ -107,6 +131,9 @@ def run_episode(
         raise ValueError(msg)
     if source in ("policy", "dagger") and controller is None:
         msg = f"source {source!r} needs a Controller"
+        raise ValueError(msg)
+    if takeover is not None and source != "policy":
+        msg = f"a takeover hands a policy episode to the expert; source is {source!r}"
         raise ValueError(msg)
     t0 = time.perf_counter()
     env = make_env(task, seed, disturbances, mjcf_path, perception=perception, camera_track=camera_track)
@@ -131,11 +158,27 @@ def run_episode(
     s_t = env.abstract_state()
     step = 0
     done = False
+    recovery = None  # the expert of the takeover under way
+    recovery_left = 0
+    if takeover is not None:
+        from physreflect_ros.sim.env import replans
+
+        if not replans(task):
+            msg = f"task {task!r} has no re-planning expert to take over (Task.replan_phase)"
+            raise ValueError(msg)
+        takeover_rng = np.random.default_rng([seed, 0x7A6E])
     while not done and env.step_count < limit:
         sim_state = env.get_sim_state() if record_sim_state else None
         td = time.perf_counter()
         decision = None
-        if source == "policy":
+        if recovery is not None:
+            commanded = np.asarray(recovery.act(env), dtype=np.float32)[None]
+            instruction, token = env.instruction, ""
+            recovery_left -= 1
+            res.expert_steps += 1
+            if recovery_left <= 0:
+                recovery = None
+        elif source == "policy":
             decision = controller.decide(s_t, step)  # type: ignore[union-attr]
             seg = decision.selection.segment
             n = min(controller.config.execute_steps, seg.shape[0])  # type: ignore[union-attr]
@@ -185,6 +228,14 @@ def run_episode(
             controller.after_step(stage_advanced, reflection)
             res.resamples += attempts - 1
             res.infeasible_steps += int(not sel.feasible)
+        if takeover is not None and recovery is None and not out.done:
+            pushed = any(e.get("kind") == "push" for e in out.info["events"])
+            fired = pushed if takeover.trigger == "push" else bool(d is not None and d.exceeded)
+            if fired:
+                # a fresh expert each time: it plans from the state it finds, not from its script's place
+                recovery = env.expert(rng=takeover_rng, replan=True)
+                recovery_left = takeover.steps
+                res.takeovers += 1
         res.reflections += int(reflection is not None)
         res.discrepancies += int(d is not None and d.exceeded)
         res.clamped_steps += int(clamped)
