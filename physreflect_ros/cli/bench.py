@@ -221,7 +221,7 @@ def run_selection_bench(args: argparse.Namespace) -> int:
         save_labels,
         summarize,
     )
-    from physreflect_ros.eval.records import TASKS, jsonable
+    from physreflect_ros.eval.records import TASKS
     from physreflect_ros.eval.runner import parse_names
     from physreflect_ros.graph.params import execution_params
 
@@ -276,14 +276,22 @@ def run_selection_bench(args: argparse.Namespace) -> int:
                          "disturb": cfg.disturb,
                          "execution": execution, "wall_s": round(time.perf_counter() - t0, 1),
                          "resumed_episodes": len(finished)}
+    return _emit(summary, out, args.json, format_table(summary),
+                 "success in %, Wilson 95% CI; AUROC of E_feas (E1: the executed step alone) for bad vs good "
+                 "candidates on the oracle's states; rho: mean within-state Spearman")
+
+
+def _emit(summary: dict[str, Any], out: Path | None, as_json: bool, table: str, legend: str) -> int:
+    """A study's summary: to out/summary.json if given, then printed as JSON or as its table and legend."""
+    from physreflect_ros.eval.records import jsonable
+
     if out is not None:
         (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2) + "\n")
-    if args.json:
+    if as_json:
         print(json.dumps(jsonable(summary)))
     else:
-        print(format_table(summary))
-        print(f"wall {summary['config']['wall_s']} s; success in %, Wilson 95% CI; AUROC of E_feas (E1: the executed "
-              "step alone) for bad vs good candidates on the oracle's states; rho: mean within-state Spearman")
+        print(table)
+        print(f"wall {summary['config']['wall_s']} s; {legend}")
     return 0
 
 
@@ -295,7 +303,7 @@ def run_recovery_bench(args: argparse.Namespace) -> int:
 
     from physreflect_ros.core.errors import ConfigError
     from physreflect_ros.eval.errors import EvalConfigError
-    from physreflect_ros.eval.records import TASKS, jsonable
+    from physreflect_ros.eval.records import TASKS
     from physreflect_ros.eval.recovery import MODES, RecoveryConfig, format_table, run_study, summarize
     from physreflect_ros.eval.runner import parse_names
     from physreflect_ros.graph.params import execution_params
@@ -333,15 +341,9 @@ def run_recovery_bench(args: argparse.Namespace) -> int:
     summary["config"] = {"tasks": list(tasks), "seed": cfg.seed, "episodes": cfg.episodes, "modes": list(modes),
                          "steps": cfg.steps, "disturb": cfg.disturb, "max_steps": cfg.max_steps, "models": cfg.models,
                          "execution": execution, "wall_s": round(time.perf_counter() - t0, 1)}
-    if args.out is not None:
-        (args.out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2) + "\n")
-    if args.json:
-        print(json.dumps(jsonable(summary)))
-    else:
-        print(format_table(summary))
-        print(f"wall {summary['config']['wall_s']} s; success in %, Wilson 95% CI, then the paired difference from "
-              "base in points with its bootstrap 95% CI")
-    return 0
+    return _emit(summary, args.out, args.json, format_table(summary),
+                 "success in %, Wilson 95% CI, then the paired difference from base in points with its bootstrap "
+                 "95% CI")
 
 
 # what differs between two runs of the same episode: how long it took, when and in which process, not what happened

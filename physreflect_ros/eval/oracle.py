@@ -45,7 +45,7 @@ CLAMP_PENALTY = 0.01
 
 @dataclass(frozen=True)
 class OracleJob:
-    """One closed-loop episode of one mode."""
+    """One closed-loop episode of one mode (of this study, and of eval.recovery's)."""
 
     task: str
     mode: str
@@ -434,34 +434,38 @@ def _run(args: tuple[OracleJob, StudyConfig]) -> OracleEpisode:
                              disturbances=None if cfg.disturb == "none" else cfg.disturb)
 
 
+def run_jobs(fn: Callable[[Any], Any], items: Sequence[Any], workers: int, take: Callable[[Any], None]) -> None:
+    """fn(item) for every item, in this process (one torch thread) or in `workers` single-thread worker
+    processes; each result goes to `take` as it ends (in any order across workers)."""
+    if not items:
+        return
+    if workers == 1:
+        from physreflect_ros.graph.factory import set_single_thread
+
+        set_single_thread()
+        for item in items:
+            take(fn(item))
+        return
+    from physreflect_ros.eval.runner import single_thread_pool
+
+    with single_thread_pool(min(workers, len(items))) as pool:
+        for out in pool.imap_unordered(fn, items, chunksize=1):
+            take(out)
+
+
 def run_study(cfg: StudyConfig, on_episode: Callable[[OracleEpisode], None] | None = None,
               finished: Sequence[OracleEpisode] = ()) -> list[OracleEpisode]:
     """Every job of the study not in `finished` (a resumed study), in worker processes when workers > 1;
     returns the finished ones and the new ones."""
     skip = {e.job for e in finished}
-    jobs = [j for j in cfg.jobs() if j not in skip]
     done: list[OracleEpisode] = list(finished)
-    if not jobs:
-        return done
 
     def take(ep: OracleEpisode) -> None:
         done.append(ep)
         if on_episode is not None:
             on_episode(ep)
 
-    if cfg.workers == 1:
-        from physreflect_ros.graph.factory import set_single_thread
-
-        set_single_thread()
-        for j in jobs:
-            take(_run((j, cfg)))
-        return done
-    from physreflect_ros.eval.runner import single_thread_pool
-
-    pool = single_thread_pool(min(cfg.workers, len(jobs)))
-    with pool:
-        for ep in pool.imap_unordered(_run, [(j, cfg) for j in jobs], chunksize=1):
-            take(ep)
+    run_jobs(_run, [(j, cfg) for j in cfg.jobs() if j not in skip], cfg.workers, take)
     return done
 
 

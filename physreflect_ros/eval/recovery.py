@@ -27,24 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from physreflect_ros.eval.oracle import OracleJob as RecoveryJob
+
 MODES = ("base", "push", "flag", "expert")
-
-
-@dataclass(frozen=True)
-class RecoveryJob:
-    """One closed-loop episode of one mode."""
-
-    task: str
-    mode: str
-    seed: int  # base seed (graph.episode.episode_seed(seed, task, episode) is the scene)
-    episode: int
-
-    @property
-    def sim_seed(self) -> int:
-        """The scene's seed, the same for every mode."""
-        from physreflect_ros.graph.episode import episode_seed
-
-        return episode_seed(self.seed, self.task, self.episode)
 
 
 @dataclass(frozen=True)
@@ -113,7 +98,8 @@ def _run(args: tuple[RecoveryJob, RecoveryConfig]) -> dict[str, Any]:
 
 def run_study(cfg: RecoveryConfig, on_episode: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """Every job of the study, in worker processes when workers > 1 (one torch thread each)."""
-    jobs = cfg.jobs()
+    from physreflect_ros.eval.oracle import run_jobs
+
     done: list[dict[str, Any]] = []
 
     def take(rec: dict[str, Any]) -> None:
@@ -121,18 +107,7 @@ def run_study(cfg: RecoveryConfig, on_episode: Callable[[dict[str, Any]], None] 
         if on_episode is not None:
             on_episode(rec)
 
-    if cfg.workers == 1:
-        from physreflect_ros.graph.factory import set_single_thread
-
-        set_single_thread()
-        for j in jobs:
-            take(run_job(j, cfg))
-        return done
-    from physreflect_ros.eval.runner import single_thread_pool
-
-    with single_thread_pool(min(cfg.workers, len(jobs))) as pool:
-        for rec in pool.imap_unordered(_run, [(j, cfg) for j in jobs], chunksize=1):
-            take(rec)
+    run_jobs(_run, [(j, cfg) for j in cfg.jobs()], cfg.workers, take)
     return done
 
 
