@@ -4,7 +4,8 @@ Every EpisodeCommand names its run (run_token, a random id per client run; "" fo
 sender such as `ros2 topic pub`), and every EpisodeStatus carries the token of the run whose
 episode it reports, so a client listens only to its own episodes. A START while an episode runs
 is refused unless it says preempt (then the running episode ends first, with the preempting run
-named as the reason); a STOP is obeyed only from the run that owns the episode.
+named as the reason); a repeat of the START just obeyed is ignored (clients repeat a START until
+the driver answers); a STOP is obeyed only from the run that owns the episode.
 
 What this protects against: mistakes and a second client on the same domain (a stray
 `physreflect run`, a test, a replayed command). What it does not: a hostile process on the
@@ -37,8 +38,16 @@ class Verdict:
     reason: str = ""
 
 
-def judge_start(running: tuple[int, str] | None, episode_id: int, token: str, preempt: bool) -> Verdict:
-    """A START for episode_id from run `token`; running: (episode id, owner's token), or None when idle."""
+def judge_start(running: tuple[int, str] | None, episode_id: int, token: str, preempt: bool,
+                recent: tuple[int, str] | None = None) -> Verdict:
+    """A START for episode_id from run `token`; running: (episode id, owner's token), or None when idle;
+    recent: the episode last started (id, token) while it runs or shortly after it started.
+
+    A client repeats its START until the driver answers (DDS drops a sample sent before the reader
+    matched the writer), so a repeat of the episode just started is ignored, not refused nor rerun.
+    """
+    if recent is not None and (episode_id, token) == recent:
+        return Verdict("ignore", f"a repeated START of episode {episode_id} of {who(token)}, which started already")
     if running is None:
         return Verdict("start")
     running_id, owner = running

@@ -213,6 +213,7 @@ class ArmDriver(ArmEpisodeNode):
         self.task = task
         self.episode_id = int(msg.episode_id)
         self.run_token = str(msg.run_token)
+        self.last_started = (self.episode_id, self.run_token, time.monotonic())
         self.seed = int(msg.seed)
         self.max_steps = int(msg.max_steps) or int(self.env.max_steps)
         self.expected_step = 0

@@ -19,6 +19,8 @@ from physreflect_ros.nodes.common import ManagedNode, Param, RejectLog, stamp_no
 from physreflect_ros.robot.segments import check_segment
 
 # declared by both nodes: a hold re-sends the step's observation and ends the episode after a bound
+# a START repeated this long after its episode started (or while it runs) is the same START again
+REPEAT_WINDOW_S = 30.0
 HOLD_PARAMS = (
     Param("resend_s", 2.0, "while holding, re-send the step's observation this often, so a node that restarted "
           "or joined late gets the step it missed (s, 0 = never)", low=0.0, high=60.0),
@@ -41,6 +43,8 @@ class ArmEpisodeNode(ManagedNode):
         self.holding = ""
         self.last_command = time.monotonic()
         self.run_token = ""  # EpisodeCommand.run_token of the running episode's run (graph.protocol)
+        # the episode last started, (id, run token, when): a repeat of its START is ignored
+        self.last_started: tuple[int, str, float] | None = None
         self._last_resend = 0.0
         self.resent = 0
         self.reset_counts()
@@ -58,11 +62,16 @@ class ArmEpisodeNode(ManagedNode):
         if msg.command == EpisodeCommand.COMMAND_STOP:
             v = judge_stop(running, int(msg.episode_id), msg.run_token)
         elif msg.command == EpisodeCommand.COMMAND_START:
-            v = judge_start(running, int(msg.episode_id), msg.run_token, bool(msg.preempt))
+            last = self.last_started
+            fresh = last is not None and (self.active or time.monotonic() - last[2] < REPEAT_WINDOW_S)
+            recent = (last[0], last[1]) if last is not None and fresh else None
+            v = judge_start(running, int(msg.episode_id), msg.run_token, bool(msg.preempt), recent)
         else:
             v = Verdict("refuse", f"unknown command {msg.command}")
         if v.action == "refuse":
             self.rejects("episode_command", v.reason)
+        elif v.action == "ignore" and msg.command == EpisodeCommand.COMMAND_START:
+            self.get_logger().debug(v.reason)
         elif v.action == "preempt":
             self.get_logger().warning(f"episode {self.episode_id} of {who(self.run_token)} {v.reason}")
         return v

@@ -46,6 +46,7 @@ class EpisodeOutcome:
         }
 
 
+START_RESEND_S = 1.0  # a START the driver has not answered is repeated this often
 START_TIMEOUT_S = 60.0  # a START the driver neither starts nor answers within this is reported
 
 
@@ -181,8 +182,21 @@ class EpisodeClient(Node):
                            disturbances=disturbances, max_steps=max_steps, preempt=preempt)
         t0 = time.monotonic()
         self.pub.publish(cmd)
+        resend_at = [t0 + START_RESEND_S]
+
+        def started() -> bool:
+            if episode_id in self.status:
+                return True
+            # DDS drops a sample that reaches a reader before it has matched the writer (a volatile
+            # reader takes nothing from before), so the START is repeated until the driver answers;
+            # the driver ignores a repeat of the START it obeyed (graph.protocol)
+            if time.monotonic() >= resend_at[0]:
+                self.pub.publish(cmd)
+                resend_at[0] = time.monotonic() + START_RESEND_S
+            return False
+
         # a refused START (another run's episode is running) would otherwise be waited out in silence
-        self.spin_until(lambda: episode_id in self.status, start_timeout_s,
+        self.spin_until(started, start_timeout_s,
                         f"the driver to start episode {episode_id} (a START is refused while another run's "
                         "episode runs, unless it preempts: see the driver's log)", alive)
 

@@ -377,6 +377,7 @@ class TrajectoryBridge(ArmEpisodeNode):
         if self.active:  # a preemption (judge refused any other start while one runs)
             self._abort(v.reason)
         self.run_token = str(msg.run_token)
+        self.last_started = (int(msg.episode_id), self.run_token, time.monotonic())
         self.task, self.seed = task, int(msg.seed)
         self.instruction = self.params["instruction"] or task_instruction(task, self.seed)
         self.max_steps = int(msg.max_steps) or int(TASKS[task].max_steps)

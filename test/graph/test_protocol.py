@@ -17,6 +17,14 @@ def test_a_start_while_another_runs_is_refused_unless_it_preempts() -> None:
     assert v.action == "refuse" and "episode 1 of run aaaaaaaa is running" in v.reason and "preempt" in v.reason
     assert judge_start((1, A), 2, A, False).action == "refuse"  # the owner too: its episode is not over
     assert judge_start((1, A), 1, A, True).action == "refuse"  # a repeated START is no preemption
+
+
+def test_a_repeat_of_the_start_just_obeyed_is_ignored_not_refused_nor_rerun() -> None:
+    v = judge_start((1, A), 1, A, False, recent=(1, A))
+    assert v.action == "ignore" and "repeated START of episode 1 of run aaaaaaaa" in v.reason
+    assert judge_start(None, 1, A, False, recent=(1, A)).action == "ignore"  # it ended already: not run again
+    assert judge_start(None, 2, A, False, recent=(1, A)).action == "start"
+    assert judge_start((1, A), 1, B, False, recent=(1, A)).action == "refuse"  # another run's START is no repeat
     v = judge_start((1, A), 7, B, True)
     assert v.action == "preempt" and v.reason == "preempted by episode 7 of run bbbbbbbb"
 

@@ -231,14 +231,25 @@ def test_bridge_runs_episodes_for_a_robot_driver(tmp_path: Path) -> None:
     def ended(episode: int) -> EpisodeStatus | None:
         return next((s for s in status if s.episode_id == episode and s.event == EpisodeStatus.EVENT_END), None)
 
+    def start_episode(episode: int, seed: int, max_steps: int) -> None:
+        """START, repeated each second until the episode's first observation, as EpisodeClient does (DDS drops
+        a sample that reaches the bridge's reader before it has matched our writer; the bridge ignores a repeat)."""
+        cmd = EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=episode, seed=seed, max_steps=max_steps)
+        deadline = time.monotonic() + 10
+        while not any(o.episode_id == episode and o.decision_step == 0 for o in obs):
+            assert time.monotonic() < deadline, f"episode {episode} did not start; status {status[-3:]}"
+            pub_cmd.publish(cmd)
+            t_next = time.monotonic() + 1.0
+            spin_until(lambda e=episode, t=t_next: time.monotonic() > t or any(
+                o.episode_id == e and o.decision_step == 0 for o in obs), 2, f"episode {episode}'s observation 0")
+
     try:
         # matched by our own writers, not only seen on the graph: a reader the graph cache lists may not
         # be matched by this process's writer yet, and a command published then is never delivered
         spin_until(lambda: pub_seg.get_subscription_count() >= 1 and node.count_publishers(TRAJECTORY_TOPIC) >= 1
                    and pub_cmd.get_subscription_count() >= 1, 60, "the bridge to come up")
         spin_until(lambda: bool(status), 10, "the bridge's idle status")
-        pub_cmd.publish(EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=1, seed=3, max_steps=4))
-        spin_until(lambda: any(o.decision_step == 0 for o in obs), 10, "observation 0")
+        start_episode(1, 3, 4)
         o0 = next(o for o in obs if o.decision_step == 0)
         start = np.asarray(o0.tcp_pos)
         assert np.allclose(o0.qpos, kin.home()) and np.allclose(o0.wrench, 0.0, atol=1e-9)  # tared
@@ -272,8 +283,7 @@ def test_bridge_runs_episodes_for_a_robot_driver(tmp_path: Path) -> None:
             assert np.allclose(np.reshape(r.applied_actions, (-1, 7)), rows, atol=2e-4) and not r.clamped
             assert not r.success and r.diagnostic_names == [] and len(r.sim_state_before) == 0
         # a stop while a 0.8 s trajectory runs: the arm is stopped where it is (one point, zero velocity)
-        pub_cmd.publish(EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=2, seed=4, max_steps=50))
-        spin_until(lambda: any(o.episode_id == 2 and o.decision_step == 0 for o in obs), 10, "episode 2")
+        start_episode(2, 4, 50)
         pub_seg.publish(_segment(2, 0, np.tile(rows[:1], (8, 1))))
         spin_until(lambda: len(robot.received) == 3, 5, "the 8-point trajectory")
         pub_cmd.publish(EpisodeCommand(command=EpisodeCommand.COMMAND_STOP, episode_id=2))
@@ -283,8 +293,7 @@ def test_bridge_runs_episodes_for_a_robot_driver(tmp_path: Path) -> None:
         spin_until(lambda: ended(2) is not None, 5, "the end of episode 2")
         assert ended(2).termination_reason == "aborted"
         # the watchdog: one segment, then silence -> holding, said in EpisodeStatus
-        pub_cmd.publish(EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=3, seed=5, max_steps=50))
-        spin_until(lambda: any(o.episode_id == 3 and o.decision_step == 0 for o in obs), 10, "episode 3")
+        start_episode(3, 5, 50)
         pub_seg.publish(_segment(3, 0, rows[:1]))
         spin_until(lambda: any(s.episode_id == 3 and s.driver_state.startswith("holding") for s in status), 5,
                    "the watchdog to hold")
@@ -297,8 +306,7 @@ def test_bridge_runs_episodes_for_a_robot_driver(tmp_path: Path) -> None:
         step1 = [o for o in obs if o.episode_id == 3 and o.decision_step == 1]
         assert len(step1) >= 3, f"step 1's observation sent {len(step1)} times during a 2 s hold (resend_s 0.5)"
         # the robot's driver goes quiet: the episode ends with an error instead of running blind
-        pub_cmd.publish(EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=4, seed=6, max_steps=50))
-        spin_until(lambda: any(o.episode_id == 4 and o.decision_step == 0 for o in obs), 10, "episode 4")
+        start_episode(4, 6, 50)
         robot.publishing = False
         spin_until(lambda: ended(4) is not None, 5, "the stale joint_states stop")
         assert ended(4).termination_reason.startswith("error: joint_states stale"), ended(4).termination_reason
