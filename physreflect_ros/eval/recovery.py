@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from physreflect_ros.eval.oracle import OracleJob as RecoveryJob
+from physreflect_ros.eval.oracle import run_jobs
 
 MODES = ("base", "push", "flag", "expert")
 
@@ -98,8 +99,6 @@ def _run(args: tuple[RecoveryJob, RecoveryConfig]) -> dict[str, Any]:
 
 def run_study(cfg: RecoveryConfig, on_episode: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """Every job of the study, in worker processes when workers > 1 (one torch thread each)."""
-    from physreflect_ros.eval.oracle import run_jobs
-
     done: list[dict[str, Any]] = []
 
     def take(rec: dict[str, Any]) -> None:

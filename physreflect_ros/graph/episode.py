@@ -132,9 +132,15 @@ def run_episode(
     if source in ("policy", "dagger") and controller is None:
         msg = f"source {source!r} needs a Controller"
         raise ValueError(msg)
-    if takeover is not None and source != "policy":
-        msg = f"a takeover hands a policy episode to the expert; source is {source!r}"
-        raise ValueError(msg)
+    if takeover is not None:
+        from physreflect_ros.sim.env import replans
+
+        if source != "policy":
+            msg = f"a takeover hands a policy episode to the expert; source is {source!r}"
+            raise ValueError(msg)
+        if not replans(task):
+            msg = f"task {task!r} has no re-planning expert to take over (Task.replan_phase)"
+            raise ValueError(msg)
     t0 = time.perf_counter()
     env = make_env(task, seed, disturbances, mjcf_path, perception=perception, camera_track=camera_track)
     env.reset()
@@ -160,13 +166,7 @@ def run_episode(
     done = False
     recovery = None  # the expert of the takeover under way
     recovery_left = 0
-    if takeover is not None:
-        from physreflect_ros.sim.env import replans
-
-        if not replans(task):
-            msg = f"task {task!r} has no re-planning expert to take over (Task.replan_phase)"
-            raise ValueError(msg)
-        takeover_rng = np.random.default_rng([seed, 0x7A6E])
+    takeover_rng = np.random.default_rng([seed, 0x7A6E]) if takeover is not None else None  # the takeovers' expert
     while not done and env.step_count < limit:
         sim_state = env.get_sim_state() if record_sim_state else None
         td = time.perf_counter()

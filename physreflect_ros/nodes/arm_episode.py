@@ -63,8 +63,9 @@ class ArmEpisodeNode(ManagedNode):
             v = judge_stop(running, int(msg.episode_id), msg.run_token)
         elif msg.command == EpisodeCommand.COMMAND_START:
             last = self.last_started
-            fresh = last is not None and (self.active or time.monotonic() - last[2] < REPEAT_WINDOW_S)
-            recent = (last[0], last[1]) if last is not None and fresh else None
+            recent = None
+            if last is not None and (self.active or time.monotonic() - last[2] < REPEAT_WINDOW_S):
+                recent = (last[0], last[1])
             v = judge_start(running, int(msg.episode_id), msg.run_token, bool(msg.preempt), recent)
         else:
             v = Verdict("refuse", f"unknown command {msg.command}")

@@ -182,17 +182,18 @@ class EpisodeClient(Node):
                            disturbances=disturbances, max_steps=max_steps, preempt=preempt)
         t0 = time.monotonic()
         self.pub.publish(cmd)
-        resend_at = [t0 + START_RESEND_S]
+        resend_at = t0 + START_RESEND_S
 
         def started() -> bool:
+            nonlocal resend_at
             if episode_id in self.status:
                 return True
             # DDS drops a sample that reaches a reader before it has matched the writer (a volatile
             # reader takes nothing from before), so the START is repeated until the driver answers;
             # the driver ignores a repeat of the START it obeyed (graph.protocol)
-            if time.monotonic() >= resend_at[0]:
+            if time.monotonic() >= resend_at:
                 self.pub.publish(cmd)
-                resend_at[0] = time.monotonic() + START_RESEND_S
+                resend_at = time.monotonic() + START_RESEND_S
             return False
 
         # a refused START (another run's episode is running) would otherwise be waited out in silence
