@@ -49,8 +49,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", required=True, type=Path, help="output folder, e.g. results/NAME (resumed if it exists)")
     p.add_argument("--models", type=Path, default=Path("models"), help="folder with full/ and ct/ checkpoints")
     p.add_argument("--reflector", type=Path, default=None,
-                   help="`train phase2` output folder: variants that reflect use its learned reflector and "
-                        "guidance-conditioned policy (default: the rule reflector)")
+                   help="`train phase2` (or `train recovery`) output folder: variants that reflect use its "
+                        "learned reflector, and every variant runs its guidance-conditioned policy.pt if it has "
+                        "one (default: the rule reflector and the checkpoint's policy)")
     p.add_argument("--params", type=Path, action="append", default=[], metavar="FILE",
                    help="ROS 2 parameter file read after params/<node>.yaml, in both modes (repeatable); the "
                         "decision parameters in force are recorded in the results")

@@ -199,9 +199,10 @@ def register(subparsers: Any) -> None:
     bench.add_arguments(b)
     b.set_defaults(func=bench.run_from_args)
 
-    from physreflect_ros.cli import train_phase2
+    from physreflect_ros.cli import train_phase2, train_recovery
 
     train_phase2.add_parsers(sub)
+    train_recovery.add_parsers(sub)
 
 
 def _phase1(args: argparse.Namespace) -> int:

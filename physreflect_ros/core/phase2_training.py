@@ -411,3 +411,135 @@ def plot_phase2(path: Path, history: Sequence[dict[str, Any]]) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def train_guided_policy(
+    d_ref: DRef, policy: Any, keep: tuple[np.ndarray, Sequence[str]], *, spec: StateSpec, config: Phase2Config,
+    out: Path, anchor_corrections: bool = True, extra_metrics: dict[str, Any] | None = None, progress: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> Phase2Outcome:
+    """L_act on D_ref (l (+) g -> a_succ) + L_keep on the original policy's unguided samples, the policy alone.
+
+    For corrections that are not the reflector's to learn (`train recovery`: the deployed reflector's
+    own tokens at the flags, the re-planning expert's actions as a_succ): the reflector is left as it
+    is. anchor_corrections: the keep set also holds D_ref's states with the plain instruction, so the
+    policy learns the corrections under the token and keeps the original's behaviour without it.
+    Whole episodes of D_ref are held out, and a random fifth of the keep states; the policy kept
+    is the epoch's (or the original's) with the lowest held-out lambda_act L_act + lambda_keep L_keep.
+    OUT gets policy.pt (only when an epoch beat the original), metrics.json and loss_curves.png.
+    """
+    from physreflect_ros.core.training import _write_metrics
+
+    say = log or (lambda _m: None)
+    cfg = config
+    other_layout = bool(d_ref.layout_digest) and d_ref.layout_digest != spec.digest
+    if len(d_ref) == 0 or d_ref.s_t.shape[1] != spec.dim or other_layout:
+        msg = (f"D_ref does not fit the models: {len(d_ref)} rows, "
+               f"{d_ref.s_t.shape[1] if len(d_ref) else '-'} dims, layout {d_ref.layout_digest[:12] or '-'}; "
+               f"the models: {spec.dim} dims, layout {spec.digest[:12]}")
+        raise DatasetError(msg)
+    h_pol = int(policy.default_horizon)
+    if d_ref.a_succ.shape[1] != h_pol:
+        msg = f"D_ref segments have {d_ref.a_succ.shape[1]} steps, the policy's horizon is {h_pol}"
+        raise DatasetError(msg)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    held = holdout_groups(d_ref.groups, cfg.holdout_fraction, cfg.seed)
+    test = np.array([str(g) in held for g in d_ref.groups], dtype=bool)
+    tr, te = np.flatnonzero(~test), np.flatnonzero(test)
+    aug = [augment(li, g) for li, g in zip(d_ref.instructions, d_ref.tokens, strict=True)]
+    original = copy.deepcopy(policy).eval()
+    k_states, k_ins = np.asarray(keep[0], dtype=np.float32), list(keep[1])
+    k_test = rng.random(len(k_ins)) < 0.2
+    if anchor_corrections:
+        # the corrections' own states with the plain instruction: without the token the policy should still do
+        # what the original did there, so the recovery is what the guidance asks for, not a new default
+        k_states = np.concatenate([k_states, np.asarray(d_ref.s_t, dtype=np.float32)])
+        k_ins = k_ins + list(d_ref.instructions)
+        k_test = np.concatenate([k_test, test])
+    ktr, kte = np.flatnonzero(~k_test), np.flatnonzero(k_test)
+    keep_tr = _keep_set(original, k_states[ktr], [k_ins[i] for i in ktr], cfg.keep_samples, cfg.seed)
+    keep_te = _keep_set(original, k_states[kte], [k_ins[i] for i in kte], max(1, cfg.keep_samples // 4),
+                        cfg.seed + 1)
+    use_keep = cfg.lambda_keep > 0 and len(keep_tr[2]) > 0
+    per_dim = float(h_pol * 7)
+    S, A = torch.as_tensor(d_ref.s_t, dtype=torch.float32), torch.as_tensor(d_ref.a_succ, dtype=torch.float32)
+    S_k, I_k, A_k = torch.as_tensor(keep_tr[0]), keep_tr[1], torch.as_tensor(keep_tr[2])
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.policy_lr, weight_decay=0.0)
+
+    def held_loss() -> tuple[float, float, float]:
+        act = _mean_nll(policy, d_ref.s_t[te], [aug[i] for i in te], d_ref.a_succ[te])
+        kp = _mean_nll(policy, *keep_te) if use_keep else math.nan
+        terms = [w * v for w, v in ((cfg.lambda_act, act), (cfg.lambda_keep, kp)) if not math.isnan(v)]
+        return (float(sum(terms)) if terms else math.nan), act, kp
+
+    best_loss, act0, keep0 = held_loss()
+    best_epoch, best_state = -1, copy.deepcopy(policy.state_dict())
+    history: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    bs = max(1, min(cfg.batch_size, tr.size))
+    keep_perm, keep_pos = np.zeros(0, np.int64), 0
+    for epoch in range(cfg.epochs):
+        policy.train()
+        perm = rng.permutation(tr)
+        sums, n_b = {"act": 0.0, "keep": 0.0}, 0
+        for i in range(0, perm.size, bs):
+            b = perm[i: i + bs]
+            l_act = policy.nll(S[b], [aug[j] for j in b], A[b]).mean() / per_dim
+            total = cfg.lambda_act * l_act
+            if use_keep:
+                kb_n = min(bs, len(I_k))
+                if keep_pos + kb_n > keep_perm.size:
+                    keep_perm, keep_pos = rng.permutation(len(I_k)), 0
+                kb = keep_perm[keep_pos: keep_pos + kb_n]
+                keep_pos += kb_n
+                l_keep = policy.nll(S_k[kb], [I_k[j] for j in kb], A_k[kb]).mean() / per_dim
+                total = total + cfg.lambda_keep * l_keep
+                sums["keep"] += float(l_keep.detach())
+            opt.zero_grad()
+            total.backward()
+            opt.step()
+            sums["act"] += float(l_act.detach())
+            n_b += 1
+        v, act, kp = held_loss()
+        row: dict[str, Any] = {"stage": "recovery", "epoch": epoch, "act": sums["act"] / max(1, n_b),
+                               "keep": sums["keep"] / max(1, n_b) if use_keep else math.nan,
+                               "heldout_act": act, "heldout_keep": kp, "heldout_policy_loss": v}
+        row["total"] = cfg.lambda_act * row["act"] + (cfg.lambda_keep * row["keep"] if use_keep else 0.0)
+        if not math.isnan(v) and (math.isnan(best_loss) or v < best_loss):
+            best_loss, best_epoch, best_state = v, epoch, copy.deepcopy(policy.state_dict())
+        history.append(row)
+        if progress and (epoch % 5 == 0 or epoch == cfg.epochs - 1):
+            say(f"recovery epoch {epoch}: " + "  ".join(f"{k} {x:.4g}" for k, x in row.items()
+                                                       if isinstance(x, float)))
+    policy.load_state_dict(best_state)
+    policy.eval()
+    improved = best_epoch >= 0
+    if not improved:
+        say("recovery: no epoch lowered the held-out policy loss; no policy.pt is written")
+    pol: dict[str, Any] = {
+        "d_ref_size": len(d_ref), "d_ref_train": int(tr.size), "d_ref_heldout": int(te.size),
+        "heldout_episodes": len(held), "keep_train": len(I_k), "keep_heldout": len(keep_te[1]),
+        "fine_tuned": improved, "selected_epoch": best_epoch, "heldout_policy_loss": best_loss,
+        "heldout_nll_guided_before": act0, "heldout_nll_guided_after": _mean_nll(
+            policy, d_ref.s_t[te], [aug[i] for i in te], d_ref.a_succ[te]),
+        "heldout_nll_plain_before": _mean_nll(original, d_ref.s_t[te], [d_ref.instructions[i] for i in te],
+                                              d_ref.a_succ[te]),
+        "heldout_nll_plain_after": _mean_nll(policy, d_ref.s_t[te], [d_ref.instructions[i] for i in te],
+                                             d_ref.a_succ[te]),
+        "heldout_keep_nll_before": keep0, "heldout_keep_nll_after": _mean_nll(policy, *keep_te),
+        "tokens": {t: int(sum(1 for x in d_ref.tokens if x == t)) for t in TOKENS if t in d_ref.tokens},
+    }
+    final: dict[str, Any] = {"policy": pol,
+                             "config": {k: list(x) if isinstance(x, tuple) else x for k, x in asdict(cfg).items()}}
+    final.update(extra_metrics or {})
+    final["wall_s"] = round(time.perf_counter() - t0, 2)
+    out.mkdir(parents=True, exist_ok=True)
+    ppath = None
+    if improved:
+        ppath = save_guided_policy(out / POLICY_FILE, policy, spec, metrics=pol)
+    elif (out / POLICY_FILE).exists():
+        (out / POLICY_FILE).unlink()  # a stale one would be loaded with this folder's reflector
+    _write_metrics(out, history, final)
+    plot_phase2(out / "loss_curves.png", history)
+    return Phase2Outcome(out / REFLECTOR_FILE, ppath, final)

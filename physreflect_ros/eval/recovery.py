@@ -165,3 +165,128 @@ def format_table(summary: dict[str, Any]) -> str:
     if shares:
         lines.append(f"all tasks: {shares}")
     return "\n".join(lines)
+
+
+# corrections for Phase II: the expert's recovery after each flag, as D_ref rows --------------------------------
+
+@dataclass(frozen=True)
+class CorrectionsConfig:
+    """What `train recovery` collects: the deployed loop under pushes, the expert recovering after each flag.
+
+    The controller is the variant that will be deployed (full, with the reflector of `reflector`, a
+    `train phase2` folder, or the rule reflector when None). At every step whose delta_t exceeds
+    tau_delta the reflector names a guidance token g, and the re-planning expert acts for the steps
+    that token stays in force plus H - 1 (so every state of the window has a whole H-step label);
+    then the policy goes on. Each state of the window becomes a D_ref row (s, l, g, a_succ = the
+    expert's next H commanded actions). Every `keep_every`-th policy step is kept, with the plain
+    instruction, as an anchor of the unguided behaviour (L_keep).
+    """
+
+    tasks: tuple[str, ...]
+    seeds: tuple[int, ...] = (0,)
+    episodes: int = 40
+    disturb: str = "push"
+    horizon: int = 8
+    window: int = 0  # steps per window; 0: the token's own active_steps
+    max_steps: int = 0
+    workers: int = 1
+    models: str = "models"
+    reflector: str | None = None
+    execution: tuple[tuple[str, Any], ...] = ()
+    keep_every: int = 4
+
+    def __post_init__(self) -> None:
+        from physreflect_ros.core.errors import ConfigError
+        from physreflect_ros.sim.env import replans
+
+        no_replan = [t for t in self.tasks if not replans(t)]
+        if no_replan or not self.tasks:
+            msg = (f"task(s) {no_replan} have no re-planning expert to label a recovery with; "
+                   "tasks that have one: drawer_cycle, lid_open")
+            raise ConfigError(msg)
+        if (self.episodes < 1 or self.horizon < 1 or self.window < 0 or self.workers < 1 or self.max_steps < 0
+                or self.keep_every < 1 or not self.seeds):
+            msg = (f"episodes, horizon, workers and keep_every must be >= 1, window and max_steps >= 0 and seeds "
+                   f"given, got {self.episodes}, {self.horizon}, {self.workers}, {self.keep_every}, {self.window}, "
+                   f"{self.max_steps}, {list(self.seeds)}")
+            raise ConfigError(msg)
+
+    def jobs(self) -> list[RecoveryJob]:
+        """Every (task, seed, episode) collected."""
+        return [RecoveryJob(t, "collect", s, e) for s in self.seeds for t in self.tasks for e in range(self.episodes)]
+
+
+def window_steps(token: str, window: int) -> int:
+    """Steps a guidance window lasts: `window`, or the token's own active_steps when 0 (at least 1)."""
+    from physreflect_ros.core.guidance import lookup
+
+    return max(1, window or lookup(token).active_steps)
+
+
+def collect_job(job: RecoveryJob, cfg: CorrectionsConfig) -> dict[str, Any]:
+    """One collection episode: its outcome, its D_ref rows and its keep states."""
+    from physreflect_ros.core.guidance import TOKENS
+    from physreflect_ros.eval.runner import _controller
+    from physreflect_ros.graph.episode import Takeover, run_episode
+
+    ctrl = _controller(cfg.models, "full", cfg.reflector, dict(cfg.execution))
+    longest = max(window_steps(t, cfg.window) for t in TOKENS)
+    keep: list[np.ndarray] = []
+
+    def sink(_topic: str, _type: str, rec: dict[str, Any], _stamp: int) -> None:
+        # a policy decision (energy scored), unguided: its state anchors what the policy does without guidance
+        if rec["step_id"] % cfg.keep_every == 0 and not rec["guidance_token"] and np.isfinite(rec["energy"]):
+            keep.append(np.asarray(rec["s_t"], dtype=np.float32))
+
+    res = run_episode(job.task, job.sim_seed, controller=ctrl, disturbances=None if cfg.disturb == "none" else
+                      cfg.disturb, episode_id=job.episode, max_steps=cfg.max_steps or None, record_sim_state=False,
+                      takeover=Takeover("flag", longest + cfg.horizon - 1, record=True), sink=sink)
+    rows: list[dict[str, Any]] = []
+    for w in res.takeover_log:
+        if not w["token"]:
+            continue
+        states, cmd = w["states"], np.asarray(w["commanded"], dtype=np.float32).reshape(-1, 7)
+        for j in range(min(window_steps(w["token"], cfg.window), len(states) - cfg.horizon + 1)):
+            rows.append({"s_t": states[j], "a_fail": w["a_fail"], "delta": w["delta"], "token": w["token"],
+                         "instruction": w["instruction"], "a_succ": cmd[j: j + cfg.horizon], "step": w["start"] + j})
+    return {"task": job.task, "seed": job.seed, "episode": job.episode, "sim_seed": job.sim_seed,
+            "success": bool(res.success), "steps": res.steps, "takeovers": res.takeovers,
+            "expert_steps": res.expert_steps, "rows": rows, "keep": keep, "instruction": res.instruction}
+
+
+def _collect(args: tuple[RecoveryJob, CorrectionsConfig]) -> dict[str, Any]:
+    return collect_job(*args)
+
+
+def collect_corrections(cfg: CorrectionsConfig, on_episode: Callable[[dict[str, Any]], None] | None = None,
+                        ) -> tuple[Any, tuple[np.ndarray, list[str]], list[dict[str, Any]]]:
+    """(D_ref of the expert's recoveries, (keep states, their plain instructions), per-episode summaries)."""
+    from physreflect_ros.core.corrective import DRef
+    from physreflect_ros.core.errors import DatasetError
+    from physreflect_ros.state_spec import STATE_SPEC as spec
+
+    eps: list[dict[str, Any]] = []
+
+    def take(rec: dict[str, Any]) -> None:
+        eps.append(rec)
+        if on_episode is not None:
+            on_episode(rec)
+
+    run_jobs(_collect, [(j, cfg) for j in cfg.jobs()], cfg.workers, take)
+    eps.sort(key=lambda r: (r["seed"], r["task"], r["episode"]))
+    rows = [(r, x) for r in eps for x in r["rows"]]
+    if not rows:
+        msg = "no flag started a recovery in these episodes: no D_ref rows (more episodes, or another disturbance)"
+        raise DatasetError(msg)
+    d_ref = DRef(
+        s_t=np.stack([x["s_t"] for _, x in rows]), a_fail=np.stack([x["a_fail"] for _, x in rows]),
+        delta=np.stack([x["delta"] for _, x in rows]), instructions=[x["instruction"] for _, x in rows],
+        tokens=[x["token"] for _, x in rows], a_succ=np.stack([x["a_succ"] for _, x in rows]),
+        groups=np.array([f"{r['task']}/{r['seed']}/{r['episode']}" for r, _ in rows]),
+        rows=np.array([x["step"] for _, x in rows], dtype=np.int64), layout_digest=spec.digest,
+    )
+    keep_s = [k for r in eps for k in r["keep"]]
+    keep_i = [r["instruction"] for r in eps for _ in r["keep"]]
+    keep = (np.stack(keep_s) if keep_s else np.zeros((0, spec.dim), np.float32), keep_i)
+    summaries = [{k: v for k, v in r.items() if k not in ("rows", "keep")} | {"rows": len(r["rows"])} for r in eps]
+    return d_ref, keep, summaries

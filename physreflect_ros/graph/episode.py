@@ -50,6 +50,7 @@ class Takeover:
 
     trigger: str
     steps: int
+    record: bool = False  # keep each takeover's states and the expert's actions (EpisodeResult.takeover_log)
 
     def __post_init__(self) -> None:
         if self.trigger not in TAKEOVER_TRIGGERS or self.steps < 1:
@@ -84,6 +85,9 @@ class EpisodeResult:
     delta_norms: list[float] = field(default_factory=list)
     takeovers: int = 0  # recoveries the re-planning expert started (Takeover)
     expert_steps: int = 0  # steps it acted in them
+    # Takeover(record=True): per takeover, the step it began, the guidance token the reflection asked
+    # for at the trigger ("" without one), and the states s_t and the expert's commanded actions
+    takeover_log: list[dict[str, Any]] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary (no per-step lists)."""
@@ -174,6 +178,9 @@ def run_episode(
         if recovery is not None:
             commanded = np.asarray(recovery.act(env), dtype=np.float32)[None]
             instruction, token = env.instruction, ""
+            if takeover is not None and takeover.record:
+                res.takeover_log[-1]["states"].append(np.asarray(s_t, dtype=np.float32))
+                res.takeover_log[-1]["commanded"].append(commanded[0].copy())
             recovery_left -= 1
             res.expert_steps += 1
             if recovery_left <= 0:
@@ -236,6 +243,12 @@ def run_episode(
                 recovery = env.expert(rng=takeover_rng, replan=True)
                 recovery_left = takeover.steps
                 res.takeovers += 1
+                if takeover.record:
+                    res.takeover_log.append({
+                        "start": step + 1, "token": reflection.token if reflection else "",
+                        "a_fail": np.asarray(commanded[0], dtype=np.float32),
+                        "delta": np.asarray(d.delta if d is not None else np.zeros_like(s_t), dtype=np.float32),
+                        "instruction": env.instruction, "states": [], "commanded": []})
         res.reflections += int(reflection is not None)
         res.discrepancies += int(d is not None and d.exceeded)
         res.clamped_steps += int(clamped)

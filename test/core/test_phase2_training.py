@@ -159,3 +159,41 @@ def test_too_few_failures_or_episodes_are_refused(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="at least 10"):
         train_phase2(lab2, d_ref2, None, spec=STATE_SPEC, stats=stats, delta_scale=np.ones(D), config=CFG,
                      out=tmp_path)
+
+
+def test_the_policy_alone_learns_the_corrections_and_keeps_its_unguided_samples(tmp_path: Path) -> None:
+    from physreflect_ros.core.phase2_training import train_guided_policy
+
+    torch.set_num_threads(1)
+    lab, d_ref, _ = _data()
+    res = train_guided_policy(d_ref, _policy(), (lab.states, list(lab.instructions)), spec=STATE_SPEC, config=CFG,
+                              out=tmp_path, progress=False)
+    p = res.metrics["policy"]
+    assert res.policy_path is not None and (tmp_path / "policy.pt").is_file()
+    assert not (tmp_path / "reflector.pt").exists(), "the reflector is not this trainer's to write"
+    assert p["fine_tuned"] and p["heldout_nll_guided_after"] < p["heldout_nll_guided_before"]
+    held = holdout_groups(d_ref.groups, CFG.holdout_fraction, CFG.seed)
+    assert p["d_ref_heldout"] == int(np.isin(d_ref.groups, sorted(held)).sum()) > 0
+    assert p["d_ref_train"] + p["d_ref_heldout"] == len(d_ref)
+    # the unguided anchor: the original's own samples stay about as likely as before
+    assert p["heldout_keep_nll_after"] < p["heldout_keep_nll_before"] + 0.5
+    doc = json.loads((tmp_path / "metrics.json").read_text())
+    assert len(doc["history"]) == CFG.epochs and {"act", "keep", "heldout_policy_loss"} <= set(doc["history"][0])
+    load_guided_policy(tmp_path / "policy.pt", STATE_SPEC)
+    # an epoch that wrecks the policy (a huge learning rate) does not beat the original: no policy.pt, and
+    # the stale one of the first run is removed (this folder's reflector would load it)
+    wild = Phase2Config(**{**CFG.__dict__, "epochs": 1, "policy_lr": 50.0})
+    res2 = train_guided_policy(d_ref, _policy(), (lab.states, list(lab.instructions)), spec=STATE_SPEC,
+                               config=wild, out=tmp_path, progress=False)
+    assert res2.policy_path is None and not (tmp_path / "policy.pt").exists()
+    assert not res2.metrics["policy"]["fine_tuned"] and res2.metrics["policy"]["selected_epoch"] == -1
+    with pytest.raises(DatasetError, match="horizon"):
+        wrong = DRef(d_ref.s_t, d_ref.a_fail, d_ref.delta, d_ref.instructions, d_ref.tokens, d_ref.a_succ[:, :2],
+                     d_ref.groups, d_ref.rows, d_ref.layout_digest)
+        train_guided_policy(wrong, _policy(), (lab.states, list(lab.instructions)), spec=STATE_SPEC, config=CFG,
+                            out=tmp_path, progress=False)
+    with pytest.raises(DatasetError, match="layout"):
+        other = DRef(d_ref.s_t, d_ref.a_fail, d_ref.delta, d_ref.instructions, d_ref.tokens, d_ref.a_succ,
+                     d_ref.groups, d_ref.rows, "0" * 64)
+        train_guided_policy(other, _policy(), (lab.states, list(lab.instructions)), spec=STATE_SPEC, config=CFG,
+                            out=tmp_path, progress=False)

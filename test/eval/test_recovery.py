@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -91,3 +92,104 @@ def test_bench_recovery_command_writes_its_episodes(tmp_path: Path, capsys) -> N
     assert len(lines) == 4 and {json.loads(x)["mode"] for x in lines} == {"base", "push", "flag", "expert"}
     assert np.isfinite(summary["config"]["wall_s"])
     assert main(["bench", "recovery", "--tasks", "shelf_insert"]) == 2
+
+
+@needs_models
+def test_a_recorded_takeover_keeps_the_token_states_and_the_experts_actions() -> None:
+    from physreflect_ros.core.controller import ExecutionConfig
+    from physreflect_ros.core.guidance import TOKENS
+    from physreflect_ros.graph.factory import load_controller
+
+    ctrl = load_controller(ROOT / "models", ExecutionConfig(variant="full", k=2, max_resamples=0))
+    for seed in range(20):
+        res = _push_episode(ctrl, Takeover("flag", 9, record=True), seed)
+        if res.takeover_log:
+            break
+    else:
+        pytest.fail("no flag in the first 80 steps of 20 push scenes")
+    assert len(res.takeover_log) == res.takeovers
+    total = 0
+    for w in res.takeover_log:
+        assert w["token"] in TOKENS, "the full variant's reflector names a token at every flag"
+        assert len(w["states"]) == len(w["commanded"]) <= 9
+        assert w["a_fail"].shape == (7,) and w["delta"].shape == w["states"][0].shape
+        total += len(w["states"])
+    assert total == res.expert_steps
+    assert res.takeover_log[0]["start"] >= 1
+
+
+@needs_models
+def test_collected_corrections_are_the_experts_next_actions_in_each_window(tmp_path: Path) -> None:
+    from physreflect_ros.core.guidance import lookup
+    from physreflect_ros.eval.recovery import CorrectionsConfig, RecoveryJob, collect_job, window_steps
+
+    cfg = CorrectionsConfig(("drawer_cycle",), (0,), 1, horizon=8, max_steps=120,
+                            models=str(ROOT / "models"), reflector=None, execution=(("k", 2),))
+    out = None
+    for ep in range(10):
+        out = collect_job(RecoveryJob("drawer_cycle", "collect", 0, ep), cfg)
+        if out["rows"]:
+            break
+    assert out is not None and out["rows"], "no flag in 10 push scenes"
+    rows = out["rows"]
+    starts = sorted({r["step"] - j for r in rows for j in range(window_steps(r["token"], 0)) if r["step"] - j >= 0})
+    assert starts
+    for r in rows:
+        assert r["a_succ"].shape == (8, 7) and r["s_t"].shape == (49,)
+        assert window_steps(r["token"], 0) == lookup(r["token"]).active_steps
+    # consecutive rows of one window: the label of the second is the first's shifted by one step
+    pairs = [(a, b) for a, b in itertools.pairwise(rows) if b["step"] == a["step"] + 1]
+    assert pairs
+    a, b = pairs[0]
+    np.testing.assert_array_equal(a["a_succ"][1:], b["a_succ"][:-1])
+    assert out["keep"] and all(k.shape == (49,) for k in out["keep"])
+    assert window_steps("regrasp", 3) == 3
+    with pytest.raises(ConfigError, match="re-planning expert"):
+        CorrectionsConfig(("shelf_insert",))
+    with pytest.raises(ConfigError, match="keep_every"):
+        CorrectionsConfig(("lid_open",), keep_every=0)
+
+
+@needs_models
+def test_train_recovery_refuses_what_it_cannot_do(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from physreflect_ros.cli.main import main
+
+    models = str(ROOT / "models")
+    assert main(["train", "recovery", "--models", models, "--reflector", str(tmp_path / "none"),
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "no learned reflector" in capsys.readouterr().err
+    refl = ROOT / "models" / "reflector"
+    assert main(["train", "recovery", "--models", models, "--reflector", str(refl), "--out", str(refl)]) == 2
+    assert "reflector's own folder" in capsys.readouterr().err
+    assert main(["train", "recovery", "--models", models, "--reflector", str(refl), "--tasks", "table_busy",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "re-planning expert" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists(), "nothing is written when the command refuses"
+
+
+@needs_models
+def test_train_recovery_end_to_end_on_two_episodes(tmp_path: Path) -> None:
+    from physreflect_ros.cli.main import main
+    from physreflect_ros.core.corrective import DRef
+    from physreflect_ros.sim.perception import STATE_SPEC
+
+    out = tmp_path / "rec"
+    rc = main(["train", "recovery", "--models", str(ROOT / "models"), "--reflector", str(ROOT / "models" / "reflector"),
+               "--tasks", "drawer_cycle", "--episodes", "2", "--max-steps", "120", "--epochs", "2",
+               "--params", str(_k2(tmp_path)), "--out", str(out)])
+    assert rc == 0
+    for name in ("reflector.pt", "d_ref.npz", "keep_states.npz", "episodes.jsonl", "metrics.json", "loss_curves.png"):
+        assert (out / name).is_file(), name
+    d_ref = DRef.load_npz(out / "d_ref.npz", STATE_SPEC)
+    m = json.loads((out / "metrics.json").read_text())["final"]
+    assert m["policy"]["d_ref_size"] == len(d_ref) > 0 and d_ref.a_succ.shape[1:] == (8, 7)
+    assert m["collection"]["episodes"] == 2 and m["collection"]["rows"] == len(d_ref)
+    assert (out / "reflector.pt").read_bytes() == (ROOT / "models" / "reflector" / "reflector.pt").read_bytes()
+    assert (out / "policy.pt").is_file() == m["policy"]["fine_tuned"]
+
+
+def _k2(tmp_path: Path) -> Path:
+    p = tmp_path / "k2.yaml"
+    p.write_text("".join(f"{node}:\n  ros__parameters:\n    k: 2\n    max_resamples: 0\n"
+                         for node in ("policy_sampler", "feasibility_scorer", "reflector")))
+    return p
