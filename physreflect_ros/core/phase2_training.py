@@ -116,6 +116,22 @@ def reflector_metrics(y: np.ndarray, pred: np.ndarray, conf: np.ndarray) -> dict
     }
 
 
+class _Batches:
+    """Index batches into n items, drawn in order from a permutation that is redrawn when it runs short."""
+
+    def __init__(self, n: int, rng: np.random.Generator) -> None:
+        self.n, self.rng = n, rng
+        self.perm, self.pos = np.zeros(0, np.int64), 0
+
+    def take(self, k: int) -> np.ndarray:
+        """The next k indices."""
+        if self.pos + k > self.perm.size:
+            self.perm, self.pos = self.rng.permutation(self.n), 0
+        out = self.perm[self.pos: self.pos + k]
+        self.pos += k
+        return out
+
+
 def _keep_set(policy: Any, states: np.ndarray, instructions: Sequence[str], n: int,
               seed: int) -> tuple[np.ndarray, list[str], np.ndarray]:
     """(states, l, segments): one sample of the original policy per state, with the plain instruction."""
@@ -228,7 +244,8 @@ def train_phase2(
     history: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     pol_bs = max(1, min(cfg.batch_size, ref_train_idx.size)) if tune else 0
-    ref_perm, ref_pos, keep_perm, keep_pos = np.zeros(0, np.int64), 0, np.zeros(0, np.int64), 0
+    ref_perm, ref_pos = np.zeros(0, np.int64), 0
+    keep_batches = _Batches(len(I_k), rng)
     n_batches = math.ceil(len(idx_train) / cfg.batch_size)
     # one pass over D_ref per epoch, spread over the reflector's batches: D_ref is often a few dozen
     # corrections against thousands of failures, and one policy step per reflector batch overfits them
@@ -269,11 +286,7 @@ def train_phase2(
                 total = total + cfg.lambda_act * l_act
                 sums["act"] += float(l_act.detach())
                 if use_keep:
-                    kb_n = min(pol_bs, len(I_k))
-                    if keep_pos + kb_n > keep_perm.size:
-                        keep_perm, keep_pos = rng.permutation(len(I_k)), 0
-                    kb = keep_perm[keep_pos: keep_pos + kb_n]
-                    keep_pos += kb_n
+                    kb = keep_batches.take(min(pol_bs, len(I_k)))
                     l_keep = policy.nll(S_k[kb], [I_k[j] for j in kb], A_k[kb]).mean() / per_dim
                     total = total + cfg.lambda_keep * l_keep
                     sums["keep"] += float(l_keep.detach())
@@ -478,7 +491,7 @@ def train_guided_policy(
     history: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     bs = max(1, min(cfg.batch_size, tr.size))
-    keep_perm, keep_pos = np.zeros(0, np.int64), 0
+    keep_batches = _Batches(len(I_k), rng)
     for epoch in range(cfg.epochs):
         policy.train()
         perm = rng.permutation(tr)
@@ -488,11 +501,7 @@ def train_guided_policy(
             l_act = policy.nll(S[b], [aug[j] for j in b], A[b]).mean() / per_dim
             total = cfg.lambda_act * l_act
             if use_keep:
-                kb_n = min(bs, len(I_k))
-                if keep_pos + kb_n > keep_perm.size:
-                    keep_perm, keep_pos = rng.permutation(len(I_k)), 0
-                kb = keep_perm[keep_pos: keep_pos + kb_n]
-                keep_pos += kb_n
+                kb = keep_batches.take(min(bs, len(I_k)))
                 l_keep = policy.nll(S_k[kb], [I_k[j] for j in kb], A_k[kb]).mean() / per_dim
                 total = total + cfg.lambda_keep * l_keep
                 sums["keep"] += float(l_keep.detach())
