@@ -107,6 +107,8 @@ class StaticWaitSetExecutor(Executor):
         self.rebuilds = 0  # wait-set builds so far (tests and benchmarks read it)
         self.wakeups = 0
         self.callbacks = 0
+        self.take_errors = 0  # messages taken that rclpy could not convert (dropped, logged)
+        self._take_error_logged = -1e9
 
     # entity bookkeeping ---------------------------------------------------------------------------
     def wake(self) -> None:
@@ -313,7 +315,14 @@ class StaticWaitSetExecutor(Executor):
             for _ in range(self.max_take):
                 if self._dirty:
                     return ran
-                got = sub.handle.take_message(sub.msg_type, sub.raw)
+                try:
+                    got = sub.handle.take_message(sub.msg_type, sub.raw)
+                except RuntimeError as exc:
+                    if self._shutting_down():
+                        # a signal landed while we took: the end of spin, not a crash
+                        raise ExternalShutdownException() from exc
+                    self._take_failed(sub, exc)
+                    break
                 if got is None:
                     break
                 ran += 1
@@ -343,6 +352,38 @@ class StaticWaitSetExecutor(Executor):
                     future._set_executor(self)
                 self._run_task(Task(wt.execute, (data,), executor=self))
         return ran
+
+    def _shutting_down(self, grace_s: float = 0.2) -> bool:
+        """Whether the context goes down within grace_s: after a failed take, to tell a signal from bad data.
+
+        A SIGINT's KeyboardInterrupt can fire inside the Python code rclpy's C converter runs for a
+        message; the converter then fails and pybind11 reports only "Unable to convert call argument",
+        while rclpy's signal thread shuts the context down a moment later.
+        """
+        deadline = time.monotonic() + grace_s
+        while self._context.ok():
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.01)
+        return True
+
+    def _take_failed(self, sub: _Sub, exc: Exception) -> None:
+        """A message rclpy took but could not hand to Python (its C converter failed): dropped, counted, logged.
+
+        Seen once in a fresh-clone test run, at a graph's stop (pybind11's "Unable to convert call argument
+        '0'": the generated converter returned NULL); it ended the node with exit code 1. One message that
+        cannot be delivered must not end a node: it goes on with the next one.
+        """
+        from rclpy.logging import get_logger
+
+        self.take_errors += 1
+        topic = getattr(sub.entity, "topic_name", "?")
+        now = time.monotonic()
+        if now - self._take_error_logged >= 1.0:  # at most one line a second under a flood
+            self._take_error_logged = now
+            get_logger("executor").error(
+                f"a message on {topic} could not be converted to Python and was dropped "
+                f"({self.take_errors} so far): {exc}")
 
     def _call(self, callback: Callable[..., Any], *args: Any, is_async: bool = False) -> None:
         if is_async:

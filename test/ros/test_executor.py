@@ -191,3 +191,58 @@ def test_run_node_autostarts_a_lifecycle_node_and_exits_cleanly_on_a_signal(sig:
         assert proc.returncode == 0, f"attempt {attempt}: exit {proc.returncode} after {name}; stderr: {err[-2000:]}"
         assert "closed" in out, f"attempt {attempt}: close() did not run after {name}; stdout {out!r}"
         assert "Traceback" not in err, err[-2000:]
+
+
+class _FailingTake:
+    """A subscription handle whose next take gets the message and then fails like rclpy's converter once did."""
+
+    def __init__(self, real: object, before: Callable[[], None] | None = None) -> None:
+        self.real, self.before, self.armed = real, before, True
+
+    def take_message(self, msg_type: object, raw: bool) -> object:
+        got = self.real.take_message(msg_type, raw)  # type: ignore[attr-defined]
+        if got is None or not self.armed:
+            return got
+        self.armed = False
+        if self.before is not None:
+            self.before()
+        msg = "Unable to convert call argument '0' to Python object"
+        raise RuntimeError(msg)
+
+
+def _wrap_take(ex: StaticWaitSetExecutor, topic: str, before: Callable[[], None] | None = None) -> None:
+    plan = ex._plan
+    assert plan is not None
+    sub = next(s for s in plan.subs.values() if s.entity.topic_name.endswith(topic))
+    sub.handle = _FailingTake(sub.handle, before)
+
+
+def test_a_message_rclpy_cannot_convert_is_dropped_and_counted_not_fatal(ctx: Context) -> None:
+    # seen once in a fresh-clone run: trajectory_bridge's take_message raised pybind11's "Unable to convert
+    # call argument '0'" (the generated converter returned NULL) and the node ended with exit code 1
+    node = Node("exec_bad_take", context=ctx)
+    got: list[str] = []
+    subscribe(node, String, "bad_chatter", lambda m: got.append(m.data), RELIABLE_QOS)
+    pub = advertise(node, String, "bad_chatter", RELIABLE_QOS)
+    ex = StaticWaitSetExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        pub.publish(String(data="first"))
+        _spin_until(ex, lambda: got == ["first"])
+        _wrap_take(ex, "bad_chatter")
+        pub.publish(String(data="lost"))
+        _spin_until(ex, lambda: ex.take_errors == 1)
+        pub.publish(String(data="after"))
+        _spin_until(ex, lambda: got == ["first", "after"])
+        assert ex.take_errors == 1
+        # the same failure while a signal shuts the context down: the end of spin, not an error
+        _wrap_take(ex, "bad_chatter", before=ctx.shutdown)
+        pub.publish(String(data="during shutdown"))
+        with pytest.raises(ExternalShutdownException):
+            for _ in range(200):
+                ex.spin_once(timeout_sec=0.05)
+        assert ex.take_errors == 1
+    finally:
+        ex.remove_node(node)
+        node.destroy_node()
+        ex.shutdown()
