@@ -175,11 +175,12 @@ class CorrectionsConfig:
 
     The controller is the variant that will be deployed (full, with the reflector of `reflector`, a
     `train phase2` folder, or the rule reflector when None). At every step whose delta_t exceeds
-    tau_delta the reflector names a guidance token g, and the re-planning expert acts for the steps
-    that token stays in force plus H - 1 (so every state of the window has a whole H-step label);
-    then the policy goes on. Each state of the window becomes a D_ref row (s, l, g, a_succ = the
-    expert's next H commanded actions). Every `keep_every`-th policy step is kept, with the plain
-    instruction, as an anchor of the unguided behaviour (L_keep).
+    tau_delta the reflector names a guidance token g, and the re-planning expert acts for the longest
+    window any token can have plus H - 1 steps (so every state of g's window has a whole H-step
+    label); then the policy goes on. Each state of g's window (the steps g stays in force, or
+    `window`) becomes a D_ref row (s, l, g, a_succ = the expert's next H commanded actions). Every
+    `keep_every`-th policy step is kept, with the plain instruction, as an anchor of the unguided
+    behaviour (L_keep).
     """
 
     tasks: tuple[str, ...]
