@@ -249,6 +249,17 @@ def test_bridge_runs_episodes_for_a_robot_driver(tmp_path: Path) -> None:
         spin_until(lambda: pub_seg.get_subscription_count() >= 1 and node.count_publishers(TRAJECTORY_TOPIC) >= 1
                    and pub_cmd.get_subscription_count() >= 1, 60, "the bridge to come up")
         spin_until(lambda: bool(status), 10, "the bridge's idle status")
+        # a START before the robot's first joint_states is refused (the bridge does not start blind), and
+        # the client's repeat starts the episode once they come: the robot is silent for the first START
+        robot.publishing = False
+        t_quiet = time.monotonic() + 0.6  # past joint_state_timeout_s 0.3: the last joint_states are stale
+        spin_until(lambda: time.monotonic() > t_quiet, 3, "the robot's joint_states to go stale")
+        for _ in range(3):  # repeated, as the client does: one START can be lost to one-sided matching
+            pub_cmd.publish(EpisodeCommand(command=EpisodeCommand.COMMAND_START, episode_id=1, seed=3, max_steps=4))
+            t_quiet = time.monotonic() + 0.4
+            spin_until(lambda t=t_quiet: time.monotonic() > t, 3, "the START without joint_states")
+        assert not any(o.episode_id == 1 for o in obs), "the bridge started an episode without joint_states"
+        robot.publishing = True
         start_episode(1, 3, 4)
         o0 = next(o for o in obs if o.decision_step == 0)
         start = np.asarray(o0.tcp_pos)
@@ -316,6 +327,10 @@ def test_bridge_runs_episodes_for_a_robot_driver(tmp_path: Path) -> None:
         codes = launcher.stop()
     assert codes == {"trajectory_bridge": 0}, codes
     rejected = _rejections(tmp_path / "logs" / "trajectory_bridge.log")
+    # the START sent while the robot was silent (and any repeat that beat its first joint_states)
+    early = [r for r in rejected if "cannot start episode 1: no joint_states" in r]
+    assert early, rejected
+    rejected = [r for r in rejected if r not in early]
     reasons = " ".join(rejected)
     assert len(rejected) == 3 and "NaN" in reasons and "step id 5" in reasons and "out of range" in reasons, rejected
 
