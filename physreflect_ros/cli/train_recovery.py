@@ -69,21 +69,22 @@ def add_parsers(sub: Any) -> None:
     p.set_defaults(func=run_recovery)
 
 
-def _collect(args: argparse.Namespace, out: Path) -> tuple[Any, tuple[Any, list[str]], dict[str, Any]]:
-    """Run the collection episodes (progress on stderr); write d_ref.npz, keep_states.npz, episodes.jsonl."""
+def _collect(args: argparse.Namespace, out: Path, horizon: int) -> tuple[Any, tuple[Any, list[str]], dict[str, Any]]:
+    """Run the collection episodes (labels of the policy's horizon; progress on stderr); write d_ref.npz,
+    keep_states.npz, episodes.jsonl."""
     import numpy as np
     from tqdm import tqdm
 
     from physreflect_ros.eval.records import TASKS
     from physreflect_ros.eval.recovery import CorrectionsConfig, collect_corrections
-    from physreflect_ros.eval.runner import parse_names
+    from physreflect_ros.eval.runner import parse_names, parse_seeds
     from physreflect_ros.graph.params import execution_params
 
     tasks = parse_names(args.tasks, TASKS, "task")
-    seeds = tuple(int(s) for s in str(args.seeds).split(",") if s.strip())
+    seeds = parse_seeds(args.seeds)
     execution, _ = execution_params(args.params)
-    cfg = CorrectionsConfig(tasks, seeds, args.episodes, args.disturb, 8, args.window, args.max_steps, args.workers,
-                            str(args.models), str(args.reflector), tuple(sorted(execution.items())))
+    cfg = CorrectionsConfig(tasks, seeds, args.episodes, args.disturb, horizon, args.window, args.max_steps,
+                            args.workers, str(args.models), str(args.reflector), tuple(sorted(execution.items())))
     bar = tqdm(total=len(cfg.jobs()), desc="train recovery: collect", unit="ep", file=sys.stderr, dynamic_ncols=True)
     n_rows = 0
 
@@ -135,6 +136,7 @@ def run_recovery(args: argparse.Namespace) -> int:
             raise CoreError(msg)
         bundle = load_bundle(args.models, "full")
         spec = bundle.state_spec
+        policy = bundle.build_policy()
         if args.d_ref is not None:
             d_ref = DRef.load_npz(args.d_ref, spec)
             with np.load(args.d_ref.with_name("keep_states.npz"), allow_pickle=False) as z:
@@ -145,13 +147,13 @@ def run_recovery(args: argparse.Namespace) -> int:
                 shutil.copyfile(args.d_ref, out / "d_ref.npz")
                 shutil.copyfile(args.d_ref.with_name("keep_states.npz"), out / "keep_states.npz")
         else:
-            d_ref, keep, info = _collect(args, out)
+            d_ref, keep, info = _collect(args, out, int(policy.default_horizon))
         print(f"D_ref: {len(d_ref)} corrections from {len(set(d_ref.groups.tolist()))} episodes; "
               f"{len(keep[1])} keep states", file=sys.stderr)
         torch.set_num_threads(max(1, args.threads))
         cfg = Phase2Config(seed=args.seed, epochs=args.epochs, holdout_fraction=args.holdout, lambda_text=0.0,
                            lambda_act=args.lambda_act, lambda_keep=args.lambda_keep, policy_lr=args.policy_lr)
-        outcome = train_guided_policy(d_ref, bundle.build_policy(), keep, spec=spec, config=cfg, out=out,
+        outcome = train_guided_policy(d_ref, policy, keep, spec=spec, config=cfg, out=out,
                                       anchor_corrections=not args.no_anchor_corrections,
                                       extra_metrics={"collection": info, "reflector_source": str(src)},
                                       log=lambda m: print(m, file=sys.stderr))

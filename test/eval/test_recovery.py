@@ -164,6 +164,9 @@ def test_train_recovery_refuses_what_it_cannot_do(tmp_path: Path, capsys: pytest
     assert main(["train", "recovery", "--models", models, "--reflector", str(refl), "--tasks", "table_busy",
                  "--out", str(tmp_path / "o")]) == 2
     assert "re-planning expert" in capsys.readouterr().err
+    assert main(["train", "recovery", "--models", models, "--reflector", str(refl), "--seeds", "zero",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "--seeds must be" in capsys.readouterr().err
     assert not (tmp_path / "o").exists(), "nothing is written when the command refuses"
 
 
