@@ -197,3 +197,34 @@ def test_calibrate_policy_and_refit_on_the_committed_models(tmp_path: Path, caps
     assert all(torch.equal(a.policy_state[k], b.policy_state[k]) for k in a.policy_state)
     assert main(["train", "calibrate-policy", "--seeds", "x", "--out", str(tmp_path / "y")]) == 2
     assert main(["train", "refit", "--data", str(tmp_path / "absent.npz"), "--out", str(tmp_path / "z")]) == 2
+
+
+def test_phase1_guided_corrections_join_the_policy_batches(
+    trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--guided takes D_ref files (two are concatenated) and refuses a file that is not one, by name."""
+    import numpy as np
+
+    from physreflect_ros.bag.dataset import load_dataset
+    from physreflect_ros.core.corrective import DRef
+
+    root = trained.parent
+    hq, _ = load_dataset([root / "hq"], STATE_SPEC)
+    files = []
+    for i, rows in enumerate((np.arange(0, 20), np.arange(20, 30))):
+        seg = np.zeros((rows.size, 8, 7), dtype=np.float32)
+        d = DRef(hq.states[rows], hq.actions[rows], np.zeros_like(hq.states[rows]),
+                 ["insert the block into the shelf"] * rows.size, ["regrasp"] * rows.size, seg,
+                 np.array(["ep0"] * rows.size), rows.astype(np.int64), STATE_SPEC.digest)
+        files.append(tmp_path / f"d_ref{i}.npz")
+        d.save_npz(files[-1])
+    args = ["train", "phase1", "--mix", str(root / "mix"), "--hq", str(root / "hq"),
+            "--config", str(root / "tiny.yaml"), "--threads", "1", "--no-progress", "--no-eval-set"]
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / "g"), "--guided", *map(str, files), "--set", "guided_share=0.2"]) == 0
+    out = capsys.readouterr().out
+    assert "guided: 30" in out and "guided corrections: 30 rows, 20% of each policy batch" in out
+    assert load_checkpoint(tmp_path / "g" / "checkpoint.pt", STATE_SPEC).config["guided_share"] == 0.2
+    np.savez(tmp_path / "junk.npz", x=np.zeros(3))
+    assert main([*args, "--out", str(tmp_path / "j"), "--guided", str(tmp_path / "junk.npz")]) == 1
+    assert "is not a D_ref file" in capsys.readouterr().err

@@ -50,6 +50,9 @@ def register(subparsers: Any) -> None:
     ph.add_argument("--hq", nargs="+", type=Path, default=None, help="D_hq: bags and/or .npz (default: D_mix)")
     ph.add_argument("--dart", nargs="+", type=Path, default=None,
                     help="DART bags (collect --kind dart): extra policy data, the expert's labels on noisy executions")
+    ph.add_argument("--guided", nargs="+", type=Path, default=None, metavar="D_REF.npz",
+                    help="corrections the policy learns under their guidance token (`train recovery`'s d_ref.npz): "
+                         "guided_share of each policy batch")
     ph.add_argument("--config", type=Path, default=None, help="YAML with Phase1Config keys (optionally under 'phase1')")
     ph.add_argument(
         "--out", required=True, type=Path, help="output directory (checkpoint.pt, metrics.json, loss_curves.png)"
@@ -252,9 +255,12 @@ def _phase1(args: argparse.Namespace) -> int:
             dart, spec = load_dataset(args.dart, spec, successful_only=True, report=rep_dart)
             for line in rep_dart.lines():
                 print(f"D_dart {line}")
+        guided = _guided(args.guided, spec)
         print(f"D_mix: {len(mix)} transitions, {len(np.unique(mix.episode_ids))} episodes; "
-              f"D_hq: {len(hq) if hq is not None else 'D_mix'}; D_dart: {len(dart) if dart is not None else 0}")
-        res = train_phase1(cfg, mix, hq, spec, args.out, progress=not args.no_progress, log=print, d_dart=dart)
+              f"D_hq: {len(hq) if hq is not None else 'D_mix'}; D_dart: {len(dart) if dart is not None else 0}; "
+              f"guided: {len(guided) if guided is not None else 0}")
+        res = train_phase1(cfg, mix, hq, spec, args.out, progress=not args.no_progress, log=print, d_dart=dart,
+                           d_guided=guided)
         train_s = time.perf_counter() - t0
         hq_bags = [p for p in (args.hq or []) if not str(p).endswith(".npz")]
         if hq_bags and len(hq_bags) == len(args.hq) and not args.no_eval_set:
@@ -277,6 +283,25 @@ def _phase1(args: argparse.Namespace) -> int:
         f"cycle_error={final['cycle_error']:.4g}  wall={time.perf_counter() - t0:.0f}s"
     )
     return 0
+
+
+def _guided(paths: list[Path] | None, spec: Any) -> Any:
+    """The D_ref files of --guided as one DRef (None without any); DatasetError naming a file that does not fit."""
+    if not paths:
+        return None
+    from physreflect_ros.core.corrective import DRef
+
+    parts = [DRef.load_npz(p, spec) for p in paths]
+    if len(parts) == 1:
+        return parts[0]
+    # episode groups are named per file, so that two collections' episodes stay apart
+    return DRef(
+        np.concatenate([d.s_t for d in parts]), np.concatenate([d.a_fail for d in parts]),
+        np.concatenate([d.delta for d in parts]), [x for d in parts for x in d.instructions],
+        [x for d in parts for x in d.tokens], np.concatenate([d.a_succ for d in parts]),
+        np.concatenate([np.char.add(f"{i}:", d.groups.astype(str)) for i, d in enumerate(parts)]),
+        np.concatenate([d.rows for d in parts]), parts[0].layout_digest,
+    )
 
 
 def _eval(args: argparse.Namespace) -> int:

@@ -100,6 +100,9 @@ class Phase1Config:
     # "hold" starts one at every step and pads past the last with a hold (zero motion, last gripper);
     # "repeat" pads with the last action itself (a task that ends mid-push keeps pushing)
     policy_end_padding: str = "none"
+    # share of each L_policy batch (stages a and c) drawn from the guided corrections of `train phase1
+    # --guided` (ignored without them): the recovery the policy should do while a token is in force
+    guided_share: float = 0.1
     tau_e_quantile: float = 0.95
     tau_delta_quantile: float = 0.95
     # per-dim divisor of the discrepancy before tau_delta's norms: "delta_std" (the training data's
@@ -162,6 +165,9 @@ class Phase1Config:
             raise ConfigError(msg)
         if self.tau_delta_scale not in ("delta_std", "none"):
             msg = f"Phase1Config.tau_delta_scale must be 'delta_std' or 'none', got {self.tau_delta_scale!r}"
+            raise ConfigError(msg)
+        if not 0 <= self.guided_share < 1:
+            msg = f"Phase1Config.guided_share must be in [0, 1), got {self.guided_share}"
             raise ConfigError(msg)
         if not 0 <= self.holdout_fraction < 1:
             msg = f"Phase1Config.holdout_fraction must be in [0, 1), got {self.holdout_fraction}"

@@ -31,18 +31,20 @@ import torch
 
 from physreflect_ros.core.calibration import TauDelta, calibrate_tau_delta, calibrate_tau_e, one_step_discrepancies
 from physreflect_ros.core.checkpoint import CheckpointBundle, CheckpointError, load_checkpoint, save_checkpoint
+from physreflect_ros.core.corrective import DRef
 from physreflect_ros.core.dataset import TransitionDataset, concat
 from physreflect_ros.core.energy import FeasibilityScorer, energy_weights, rollout_energy
 from physreflect_ros.core.errors import ConfigError, DatasetError
 from physreflect_ros.core.evaluation import energy_auroc_dataset, evaluate_backbone
+from physreflect_ros.core.guidance import augment
 from physreflect_ros.core.models import ForwardModel, InverseModel, ModelConfig, feasibility_losses
 from physreflect_ros.core.normalization import NormStats
 from physreflect_ros.core.phase1_config import Phase1Config, drop_retired
 from physreflect_ros.core.state_spec import StateSpec
 
 __all__ = [
-    "STAGES", "Phase1Config", "Phase1Data", "Phase1Models", "Phase1Result", "Phase1Run", "PolicyRows", "TrainState",
-    "TransitionDataset", "build_models", "calibrate", "load_train_state", "prepare_data", "save_phase1",
+    "STAGES", "GuidedRows", "Phase1Config", "Phase1Data", "Phase1Models", "Phase1Result", "Phase1Run", "PolicyRows",
+    "TrainState", "TransitionDataset", "build_models", "calibrate", "load_train_state", "prepare_data", "save_phase1",
     "save_train_state", "stage_a_joint", "stage_b_refine", "stage_c_align", "train_phase1",
 ]
 
@@ -84,6 +86,19 @@ class Phase1Data:
     hold_keep: tuple[int, ...]  # action dims end padding keeps from an episode's last step
     ignored: tuple[int, ...]  # state dims hidden from the policy
     fine: tuple[int, ...]  # state dims the policy also sees as tanh(x / policy_fine_scale)
+    guided: GuidedRows | None = None  # corrections learned under their guidance token (train phase1 --guided)
+
+
+@dataclass
+class GuidedRows:
+    """Corrections the policy learns under guidance: first states, l (+) g, and the expert's H-step segments."""
+
+    states: np.ndarray  # (N, D) float32
+    instructions: list[str]  # the instruction with the token appended (guidance.augment)
+    segments: np.ndarray  # (N, H, A) float32
+
+    def __len__(self) -> int:
+        return len(self.instructions)
 
 
 @dataclass
@@ -121,6 +136,9 @@ class Phase1Run:
     out: Path | None
     progress: bool
     say: Callable[[str], None]
+    # draws the guided rows of an epoch apart from its other batches, so that a run with corrections
+    # draws every D_mix / D_hq batch a run without them draws
+    guided_rng: np.random.Generator | None = None
 
     @property
     def a_dim(self) -> int:
@@ -156,10 +174,16 @@ def train_phase1(
     progress: bool = True,
     log: Callable[[str], None] | None = None,
     d_dart: TransitionDataset | None = None,
+    d_guided: DRef | None = None,
 ) -> Phase1Result:
-    """Run stages (a) joint, (b) refine, (c) align, then calibrate tau_E / tau_delta and save a checkpoint."""
+    """Run stages (a) joint, (b) refine, (c) align, then calibrate tau_E / tau_delta and save a checkpoint.
+
+    d_guided: corrections (s, l (+) g -> the expert's segment, e.g. `train recovery`'s d_ref.npz) that
+    join the policy's L_policy batches under their token (guided_share of each batch), so the policy
+    learns them as what the guidance asks for while its unguided data stays D_mix / D_hq.
+    """
     say = log or (lambda m: None)
-    data = prepare_data(config, d_mix, d_hq, spec, d_dart=d_dart, say=say)
+    data = prepare_data(config, d_mix, d_hq, spec, d_dart=d_dart, d_guided=d_guided, say=say)
     models = build_models(config, data, spec)
     out = Path(out_dir) if out_dir is not None else None
     state = load_train_state(config, models, out, say)
@@ -183,6 +207,7 @@ def prepare_data(
     spec: StateSpec,
     *,
     d_dart: TransitionDataset | None = None,
+    d_guided: DRef | None = None,
     say: Callable[[str], None] | None = None,
 ) -> Phase1Data:
     """Check the datasets against the StateSpec, split D_hq into training and held-out episodes, pick policy rows."""
@@ -224,7 +249,37 @@ def prepare_data(
     if joint.starts.size == 0:
         msg = f"the policy's data ({config.policy_data}) has no {config.horizon}-step segments"
         raise DatasetError(msg)
-    return Phase1Data(d_mix, hq_train, hq_held, joint, align, hold_keep, ignored, fine)
+    guided = _guided_rows(config, d_guided, spec, d_mix.action_dim)
+    if guided is not None and say is not None:
+        say(f"guided corrections: {len(guided)} rows, {config.guided_share:.0%} of each policy batch")
+    return Phase1Data(d_mix, hq_train, hq_held, joint, align, hold_keep, ignored, fine, guided)
+
+
+def _guided_rows(config: Phase1Config, d_ref: DRef | None, spec: StateSpec, a_dim: int) -> GuidedRows | None:
+    """D_ref's corrections as guided policy rows; DatasetError naming what does not fit the models."""
+    if d_ref is None or config.guided_share == 0:
+        return None
+    if len(d_ref) == 0:
+        msg = "the guided corrections (--guided) hold no rows"
+        raise DatasetError(msg)
+    if d_ref.s_t.shape[1] != spec.dim or (d_ref.layout_digest and d_ref.layout_digest != spec.digest):
+        msg = (f"the guided corrections have states of {d_ref.s_t.shape[1]} dims, layout "
+               f"{d_ref.layout_digest[:12] or '-'}; the StateSpec has {spec.dim}, layout {spec.digest[:12]}")
+        raise DatasetError(msg)
+    if d_ref.a_succ.shape[1:] != (config.horizon, a_dim):
+        msg = (f"the guided corrections' segments are {tuple(d_ref.a_succ.shape[1:])} (steps, action dims); "
+               f"this config trains {config.horizon}-step segments of {a_dim} dims")
+        raise DatasetError(msg)
+    missing = sorted({i for i, t in enumerate(d_ref.tokens) if not t})
+    if missing:
+        msg = f"{len(missing)} guided corrections have no guidance token (first: row {missing[0]})"
+        raise DatasetError(msg)
+    segs = np.asarray(d_ref.a_succ, dtype=np.float32)
+    if not (np.isfinite(segs).all() and np.isfinite(d_ref.s_t).all()):
+        msg = "the guided corrections hold non-finite states or actions"
+        raise DatasetError(msg)
+    instr = [augment(li, g) for li, g in zip(d_ref.instructions, d_ref.tokens, strict=True)]
+    return GuidedRows(np.asarray(d_ref.s_t, dtype=np.float32), instr, segs)
 
 
 def _field_indices(config: Phase1Config, spec: StateSpec) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -465,7 +520,17 @@ def _policy_batch(
         s0, segs, iid = rows.data.padded_label_segments(h, seg_rows, run.data.hold_keep, rows.ends)
     else:
         s0, segs, iid = rows.data.label_segments(h, seg_rows)
-    return _t(s0), rows.data.instruction_strings(iid), _t(segs)
+    instr = rows.data.instruction_strings(iid)
+    g = run.data.guided
+    if g is not None and run.guided_rng is not None:
+        # guided rows are added to the batch (the share of the whole), drawn from their own stream
+        share = run.config.guided_share
+        n_g = max(1, round(bs * share / (1.0 - share)))
+        pick = run.guided_rng.integers(0, len(g), size=n_g)
+        s0 = np.concatenate([s0, g.states[pick]])
+        segs = np.concatenate([segs, g.segments[pick]])
+        instr = [*instr, *(g.instructions[i] for i in pick)]
+    return _t(s0), instr, _t(segs)
 
 
 def _t(x: np.ndarray) -> torch.Tensor:
@@ -498,6 +563,7 @@ def _run_stage(
     st.optim = None
     for epoch in range(st.done[stage], epochs[stage]):
         rng = np.random.default_rng([c.seed, si, epoch])
+        run.guided_rng = np.random.default_rng([c.seed, si, epoch, 1]) if run.data.guided is not None else None
         torch.manual_seed(c.seed * 1_000_003 + si * 1000 + epoch)
         bs, n_steps = _epoch_steps(c, stage, len(data))
         perm = rng.permutation(len(data))

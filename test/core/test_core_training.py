@@ -10,9 +10,11 @@ import pytest
 import torch
 
 from physreflect_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from physreflect_ros.core.corrective import DRef
 from physreflect_ros.core.energy import FeasibilityScorer
 from physreflect_ros.core.errors import CheckpointError, ConfigError, DatasetError
 from physreflect_ros.core.evaluation import energy_auroc, evaluate_backbone
+from physreflect_ros.core.guidance import augment
 from physreflect_ros.core.phase1_config import RETIRED
 from physreflect_ros.core.state_spec import StateSpec
 from physreflect_ros.core.toy import ToyConfig, make_toy_dataset, toy_segments, toy_state_spec
@@ -401,3 +403,57 @@ def test_committed_checkpoints_still_load(variant: str) -> None:
     cfg = Phase1Config.from_dict(b.config)
     assert cfg.variant == variant and not set(RETIRED) & set(b.config)
     assert b.build_policy().config.gripper_head == "gaussian"
+
+
+def _guided_corrections(hq: TransitionDataset, horizon: int, n: int = 64) -> DRef:
+    """Corrections at D_hq states under realign: a distinctive segment (+x, gripper open) the expert never does."""
+    rows = np.arange(0, len(hq), max(1, len(hq) // n))[:n]
+    seg = np.zeros((rows.size, horizon, 7), dtype=np.float32)
+    seg[:, :, 0], seg[:, :, 6] = 0.8, 1.0
+    instr = list(hq.instruction_strings(hq.instruction_ids[rows]))
+    return DRef(hq.states[rows].astype(np.float32), np.zeros((rows.size, 7), np.float32),
+                np.zeros_like(hq.states[rows], dtype=np.float32), instr, ["realign"] * rows.size, seg,
+                np.array([f"e{i // 8}" for i in range(rows.size)]), rows.astype(np.int64), toy_state_spec().digest)
+
+
+def test_guided_corrections_are_learned_under_their_token_only(toy_data, tmp_path: Path) -> None:
+    """--guided rows join the policy's batches under l (+) g: the token, not the plain instruction, asks for them."""
+    mix, hq = toy_data
+    spec = toy_state_spec()
+    kw = dict(epochs_joint=4, epochs_refine=1, epochs_align=1, max_steps_per_epoch=20, align_steps_per_epoch=5)
+    d_ref = _guided_corrections(hq, 4)
+    plain = train_phase1(small_config(**kw), mix, hq, spec, tmp_path / "plain", progress=False)
+    said: list[str] = []
+    guided = train_phase1(small_config(guided_share=0.3, **kw), mix, hq, spec, tmp_path / "guided", progress=False,
+                          d_guided=d_ref, log=said.append)
+    assert any("guided corrections: 64 rows, 30%" in m for m in said)
+    s = torch.as_tensor(d_ref.s_t)
+    seg = torch.as_tensor(d_ref.a_succ)
+    with_token = [augment(li, g) for li, g in zip(d_ref.instructions, d_ref.tokens, strict=True)]
+    with torch.no_grad():
+        g_tok = float(guided.policy.nll(s, with_token, seg).mean())
+        g_plain = float(guided.policy.nll(s, d_ref.instructions, seg).mean())
+        p_tok = float(plain.policy.nll(s, with_token, seg).mean())
+    assert g_tok < p_tok and g_tok < g_plain  # learned, and learned as what the token asks for
+    assert np.isfinite(guided.tau_e)
+    # the checkpoint says how it was trained
+    assert load_checkpoint(tmp_path / "guided" / "checkpoint.pt", spec).config["guided_share"] == 0.3
+
+
+def test_guided_corrections_that_do_not_fit_are_refused_by_name(toy_data, tmp_path: Path) -> None:
+    mix, hq = toy_data
+    spec = toy_state_spec()
+    with pytest.raises(ConfigError, match="guided_share"):
+        Phase1Config(guided_share=1.0)
+    kw = dict(epochs_joint=1, epochs_refine=1, epochs_align=1, max_steps_per_epoch=2, align_steps_per_epoch=1)
+    with pytest.raises(DatasetError, match=r"4-step segments"):
+        train_phase1(small_config(**kw), mix, hq, spec, tmp_path / "h", progress=False,
+                     d_guided=_guided_corrections(hq, 8))
+    bad = _guided_corrections(hq, 4)
+    bad.a_succ[3, 1, 2] = np.nan
+    with pytest.raises(DatasetError, match="non-finite"):
+        train_phase1(small_config(**kw), mix, hq, spec, tmp_path / "nan", progress=False, d_guided=bad)
+    other = _guided_corrections(hq, 4)
+    other.layout_digest = "0" * 16
+    with pytest.raises(DatasetError, match="layout"):
+        train_phase1(small_config(**kw), mix, hq, spec, tmp_path / "lay", progress=False, d_guided=other)
