@@ -51,7 +51,9 @@ def test_camera_run_records_frames_an_independent_reader_decodes_and_equals_in_p
          "--domain-id", str(_domain(1))],
         env=ros_environ, capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, f"run exited {proc.returncode}\nstderr:\n{proc.stderr[-3000:]}"
-    assert json.loads(proc.stdout)["episodes"][0]["steps"] == steps
+    episode = json.loads(proc.stdout)["episodes"][0]
+    # the episode record says why it ended (and the run's stderr what the driver held for), should it end early
+    assert episode["steps"] == steps, f"{episode}\nstderr:\n{proc.stderr[-3000:]}"
     assert is_finalized(bag)
     meta = read_metadata(bag)
     assert meta is not None
