@@ -270,10 +270,6 @@ def _guided_rows(config: Phase1Config, d_ref: DRef | None, spec: StateSpec, a_di
         msg = (f"the guided corrections' segments are {tuple(d_ref.a_succ.shape[1:])} (steps, action dims); "
                f"this config trains {config.horizon}-step segments of {a_dim} dims")
         raise DatasetError(msg)
-    missing = sorted({i for i, t in enumerate(d_ref.tokens) if not t})
-    if missing:
-        msg = f"{len(missing)} guided corrections have no guidance token (first: row {missing[0]})"
-        raise DatasetError(msg)
     segs = np.asarray(d_ref.a_succ, dtype=np.float32)
     if not (np.isfinite(segs).all() and np.isfinite(d_ref.s_t).all()):
         msg = "the guided corrections hold non-finite states or actions"
