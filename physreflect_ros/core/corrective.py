@@ -252,6 +252,23 @@ class DRef:
     def __len__(self) -> int:
         return len(self.tokens)
 
+    def check_fits(self, spec: StateSpec, *, what: str = "D_ref", horizon: int | None = None,
+                   a_dim: int | None = None, need_rows: bool = True) -> None:
+        """DatasetError naming the mismatch when these rows do not fit a model's state layout (and segments)."""
+        if need_rows and len(self) == 0:
+            msg = f"{what} holds no rows"
+            raise DatasetError(msg)
+        dims = self.s_t.shape[1] if self.s_t.ndim == 2 else "-"
+        if dims != spec.dim or (self.layout_digest and self.layout_digest != spec.digest):
+            msg = (f"{what} has states of {dims} dims, layout {self.layout_digest[:12] or '-'}; "
+                   f"the models' StateSpec has {spec.dim} dims, layout {spec.digest[:12]}")
+            raise DatasetError(msg)
+        steps, width = (self.a_succ.shape[1:3] if self.a_succ.ndim == 3 else ("-", "-"))
+        if (horizon is not None and steps != horizon) or (a_dim is not None and width != a_dim):
+            msg = (f"{what} segments are ({steps}, {width}) (steps, action dims); the policy's horizon is "
+                   f"{horizon}: it trains {horizon}-step segments of {a_dim if a_dim is not None else width} dims")
+            raise DatasetError(msg)
+
     def save_npz(self, path: str | Path) -> None:
         """Write D_ref (with its state layout digest) to one .npz."""
         np.savez_compressed(
@@ -274,13 +291,16 @@ class DRef:
             if "format" not in z or str(z["format"]) != D_REF_FORMAT:
                 msg = f"{p} is not a D_ref file (written by `physreflect train phase2`)"
                 raise DatasetError(msg)
-            digest = str(z["layout_digest"])
-            if spec is not None and (digest != spec.digest or z["s_t"].shape[1] != spec.dim):
-                msg = (f"refusing {p}: its states have layout {digest[:12]} ({z['s_t'].shape[1]} dims), "
-                       f"expected {spec.digest[:12]} ({spec.dim} dims)")
+            d = cls(z["s_t"], z["a_fail"], z["delta"], [str(x) for x in z["instructions"]],
+                    [str(x) for x in z["tokens"]], z["a_succ"], z["groups"].astype(str), z["rows"],
+                    str(z["layout_digest"]))
+        if spec is not None:
+            # a file without a digest is refused too: load_npz is where a layout is proven, not assumed
+            d.check_fits(spec, what=f"refusing {p}:", need_rows=False)
+            if not d.layout_digest:
+                msg = f"refusing {p}: it records no state layout; the models' layout is {spec.digest[:12]}"
                 raise DatasetError(msg)
-            return cls(z["s_t"], z["a_fail"], z["delta"], [str(x) for x in z["instructions"]],
-                       [str(x) for x in z["tokens"]], z["a_succ"], z["groups"].astype(str), z["rows"], digest)
+        return d
 
 
 @dataclass

@@ -445,16 +445,8 @@ def train_guided_policy(
 
     say = log or (lambda _m: None)
     cfg = config
-    other_layout = bool(d_ref.layout_digest) and d_ref.layout_digest != spec.digest
-    if len(d_ref) == 0 or d_ref.s_t.shape[1] != spec.dim or other_layout:
-        msg = (f"D_ref does not fit the models: {len(d_ref)} rows, "
-               f"{d_ref.s_t.shape[1] if len(d_ref) else '-'} dims, layout {d_ref.layout_digest[:12] or '-'}; "
-               f"the models: {spec.dim} dims, layout {spec.digest[:12]}")
-        raise DatasetError(msg)
     h_pol = int(policy.default_horizon)
-    if d_ref.a_succ.shape[1] != h_pol:
-        msg = f"D_ref segments have {d_ref.a_succ.shape[1]} steps, the policy's horizon is {h_pol}"
-        raise DatasetError(msg)
+    d_ref.check_fits(spec, what="D_ref", horizon=h_pol)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     held = holdout_groups(d_ref.groups, cfg.holdout_fraction, cfg.seed)

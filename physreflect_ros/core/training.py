@@ -259,17 +259,7 @@ def _guided_rows(config: Phase1Config, d_ref: DRef | None, spec: StateSpec, a_di
     """D_ref's corrections as guided policy rows; DatasetError naming what does not fit the models."""
     if d_ref is None or config.guided_share == 0:
         return None
-    if len(d_ref) == 0:
-        msg = "the guided corrections (--guided) hold no rows"
-        raise DatasetError(msg)
-    if d_ref.s_t.shape[1] != spec.dim or (d_ref.layout_digest and d_ref.layout_digest != spec.digest):
-        msg = (f"the guided corrections have states of {d_ref.s_t.shape[1]} dims, layout "
-               f"{d_ref.layout_digest[:12] or '-'}; the StateSpec has {spec.dim}, layout {spec.digest[:12]}")
-        raise DatasetError(msg)
-    if d_ref.a_succ.shape[1:] != (config.horizon, a_dim):
-        msg = (f"the guided corrections' segments are {tuple(d_ref.a_succ.shape[1:])} (steps, action dims); "
-               f"this config trains {config.horizon}-step segments of {a_dim} dims")
-        raise DatasetError(msg)
+    d_ref.check_fits(spec, what="the guided corrections (--guided)", horizon=config.horizon, a_dim=a_dim)
     segs = np.asarray(d_ref.a_succ, dtype=np.float32)
     if not (np.isfinite(segs).all() and np.isfinite(d_ref.s_t).all()):
         msg = "the guided corrections hold non-finite states or actions"

@@ -169,6 +169,33 @@ def test_bad_correction_config_names_the_field(field: str, value: object) -> Non
         CorrectionConfig(**{field: value})  # type: ignore[arg-type]
 
 
+def test_d_ref_that_does_not_fit_a_model_is_refused_by_name(tmp_path: Path) -> None:
+    rows = DRef(np.zeros((2, 2)), np.zeros((2, 7)), np.zeros((2, 2)), ["l", "l"], ["regrasp", "slow_down"],
+                np.zeros((2, H, 7)), np.array(["g", "g"]), np.array([0, 1]), SPEC.digest)
+    rows.check_fits(SPEC, horizon=H, a_dim=7)
+    with pytest.raises(DatasetError, match="the guided corrections holds no rows"):
+        DRef(np.zeros((0, 2)), np.zeros((0, 7)), np.zeros((0, 2)), [], [], np.zeros((0, H, 7)), np.array([]),
+             np.array([]), SPEC.digest).check_fits(SPEC, what="the guided corrections")
+    wide = StateSpec(("x", "y", "z"), {"all": (0, 3)})
+    with pytest.raises(DatasetError, match=r"states of 2 dims, layout .*StateSpec has 3 dims"):
+        rows.check_fits(wide)
+    foreign = DRef(rows.s_t, rows.a_fail, rows.delta, rows.instructions, rows.tokens, rows.a_succ, rows.groups,
+                   rows.rows, "0" * 16)
+    with pytest.raises(DatasetError, match="layout 000000000000"):
+        foreign.check_fits(SPEC)
+    with pytest.raises(DatasetError, match=r"\(4, 7\) \(steps, action dims\); the policy's horizon is 8"):
+        rows.check_fits(SPEC, horizon=8)
+    with pytest.raises(DatasetError, match=r"8-step segments of 6 dims"):
+        rows.check_fits(SPEC, horizon=8, a_dim=6)
+    # a file that records no layout cannot prove it fits
+    blank = DRef(rows.s_t, rows.a_fail, rows.delta, rows.instructions, rows.tokens, rows.a_succ, rows.groups,
+                 rows.rows, "")
+    blank.save_npz(tmp_path / "blank.npz")
+    assert len(DRef.load_npz(tmp_path / "blank.npz")) == 2
+    with pytest.raises(DatasetError, match="records no state layout"):
+        DRef.load_npz(tmp_path / "blank.npz", SPEC)
+
+
 def test_d_ref_refuses_tokens_outside_the_vocabulary() -> None:
     with pytest.raises(DatasetError, match="vocabulary"):
         DRef(np.zeros((1, 2)), np.zeros((1, 7)), np.zeros((1, 2)), ["l"], ["push_harder"], np.zeros((1, H, 7)),
